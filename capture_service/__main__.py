@@ -1,0 +1,3 @@
+from capture_service.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,221 @@
+"""The `capture-service` command line. Handlers stay thin: the work lives in the package."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from capture_service import __version__
+from capture_service.errors import UserError
+
+log = logging.getLogger("capture_service")
+
+
+def _add_zenoh_flags(p: argparse.ArgumentParser, listen_default: str) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument(
+        "--connect", action="append", metavar="EP", help="endpoint to connect to (repeatable)"
+    )
+    g.add_argument(
+        "--listen", action="append", metavar="EP", help=f"endpoint to listen on ({listen_default})"
+    )
+    g.add_argument(
+        "--zenoh-config", type=Path, metavar="FILE", help="a Zenoh JSON5 config file, used as is"
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="capture-service",
+        description="Live multi-camera depth capture, denoising and publishing over Zenoh.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("--debug", action="store_true", help="verbose logs and tracebacks")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    run = sub.add_parser(
+        "run", help="run the capture daemon (the mock rig unless --config says otherwise)"
+    )
+    run.add_argument("--config", type=Path, metavar="FILE", help="service config (YAML)")
+    run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    run.add_argument("--truth", action="store_true", help="mock rig: also publish the clean depth")
+    _add_zenoh_flags(run, "default tcp/127.0.0.1:7447")
+    run.set_defaults(handler=cmd_run)
+
+    listen = sub.add_parser("listen", help="subscribe and print per-topic rate, latency and drops")
+    listen.add_argument(
+        "--key", default="capture/**", metavar="KEYEXPR", help="key expression (capture/**)"
+    )
+    listen.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    listen.add_argument(
+        "--interval", type=float, default=1.0, metavar="S", help="report period (1 s)"
+    )
+    _add_zenoh_flags(listen, "none")
+    listen.set_defaults(handler=cmd_listen)
+
+    devices = sub.add_parser("devices", help="list attached RealSense cameras")
+    devices.set_defaults(handler=cmd_devices)
+
+    status = sub.add_parser("status", help="ask a running service for its health")
+    status.add_argument("--rig", default="*", help="rig name (all rigs)")
+    status.add_argument("--timeout", type=float, default=2.0, metavar="S")
+    _add_zenoh_flags(status, "none")
+    status.set_defaults(handler=cmd_status)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.debug else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    if not args.debug:
+        logging.getLogger("numba").setLevel(logging.WARNING)
+    if not getattr(args, "handler", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.handler(args))
+    except UserError as exc:
+        if args.debug:
+            raise
+        print(f"capture-service: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+# --- handlers ------------------------------------------------------------------------------
+
+
+def _install_stop_handlers(stop: Any) -> None:
+    def handler(signum: int, frame: FrameType | None) -> None:
+        log.info("received %s, shutting down", signal.Signals(signum).name)
+        stop()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from capture_service.config import default_mock_config, load_config
+    from capture_service.service import CaptureService
+
+    config = load_config(args.config) if args.config else default_mock_config()
+    if args.truth:
+        config.mock.truth = True
+    service = CaptureService(
+        config, listen=args.listen, connect=args.connect, zenoh_config=args.zenoh_config
+    )
+    _install_stop_handlers(service.stop)
+    service.start()
+    try:
+        service.wait(args.duration)
+    finally:
+        service.close()
+    return 0
+
+
+def cmd_listen(args: argparse.Namespace) -> int:
+    from capture_service.client import CaptureClient, ImageMessage
+
+    stopped = False
+
+    def stop() -> None:
+        nonlocal stopped
+        stopped = True
+
+    _install_stop_handlers(stop)
+    with CaptureClient(
+        connect=args.connect, listen=args.listen, zenoh_config=args.zenoh_config
+    ) as client:
+        stream = client.subscribe(args.key, buffer=256)
+        counts: dict[str, int] = defaultdict(int)
+        nbytes: dict[str, int] = defaultdict(int)
+        latencies: dict[str, list[float]] = defaultdict(list)
+        gaps: dict[str, int] = defaultdict(int)
+        last_frame: dict[str, int] = {}
+        start = last = time.monotonic()
+        print(f"listening on {args.key} (Ctrl-C to stop)", flush=True)
+        while not stopped and (args.duration is None or time.monotonic() - start < args.duration):
+            msg = stream.get(timeout=0.1)
+            if msg is not None:
+                counts[msg.key] += 1
+                if isinstance(msg, ImageMessage):
+                    nbytes[msg.key] += msg.image.nbytes
+                    latencies[msg.key].append(msg.latency_ms)
+                    frame = int(msg.meta["frame"])
+                    prev = last_frame.get(msg.key)
+                    if prev is not None and frame > prev + 1:
+                        gaps[msg.key] += frame - prev - 1
+                    last_frame[msg.key] = frame
+            now = time.monotonic()
+            if now - last >= args.interval:
+                _print_report(counts, nbytes, latencies, gaps, now - last, stream.dropped)
+                counts.clear()
+                nbytes.clear()
+                latencies.clear()
+                last = now
+    return 0
+
+
+def _print_report(
+    counts: dict[str, int],
+    nbytes: dict[str, int],
+    latencies: dict[str, list[float]],
+    gaps: dict[str, int],
+    dt: float,
+    ring_dropped: int,
+) -> None:
+    if not counts:
+        print("no messages", flush=True)
+        return
+    for key in sorted(counts):
+        lat = sorted(latencies.get(key, []))
+        lat_txt = (
+            f"  latency p50 {lat[len(lat) // 2]:6.2f} ms  max {lat[-1]:6.2f} ms" if lat else ""
+        )
+        rate_mb = nbytes.get(key, 0) / dt / 1e6
+        print(
+            f"{key:45s} {counts[key] / dt:6.1f} Hz {rate_mb:7.1f} MB/s{lat_txt}  gaps {gaps.get(key, 0)}",
+            flush=True,
+        )
+    print(f"-- dropped by this listener (slow consumer): {ring_dropped}", flush=True)
+
+
+def cmd_devices(args: argparse.Namespace) -> int:
+    print("RealSense support is not built in yet: no cameras can be listed.")
+    print("The mock rig (backend: mock) simulates four D415s: run `capture-service run`.")
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from capture_service.client import CaptureClient
+
+    with CaptureClient(
+        connect=args.connect, listen=args.listen, zenoh_config=args.zenoh_config
+    ) as client:
+        answers = client.status(rig=args.rig, timeout=args.timeout)
+    if not answers:
+        endpoints = ", ".join(args.connect or ["tcp/127.0.0.1:7447"])
+        print(f"no capture service answered on {endpoints}; is one running?", file=sys.stderr)
+        return 1
+    for status in answers:
+        print(json.dumps(status, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

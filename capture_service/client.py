@@ -1,0 +1,196 @@
+"""Client library for downstream programs: subscribe to a running service, get numpy arrays.
+
+    from capture_service.client import CaptureClient
+
+    with CaptureClient(connect=["tcp/127.0.0.1:7447"]) as client:
+        with client.subscribe("capture/mock/*/depth/raw") as stream:
+            msg = stream.get(timeout=1.0)
+            depth_m = msg.depth_m          # (H, W) float32 metres
+            print(msg.meta["camera"], msg.meta["set"], msg.latency_ms)
+
+Each subscription keeps a small ring buffer: a consumer slower than the stream loses the oldest
+messages (counted in `stream.dropped`) and never slows the service or other consumers down.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import deque
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import zenoh
+
+from capture_service.config import ZenohConfig
+from capture_service.transport.keys import DEFAULT_PREFIX
+from capture_service.transport.session import build_config, client_settings, open_session
+from capture_service.transport.wire import (
+    ImageMessage,
+    WireFormatError,
+    decode_attachment,
+    decode_image,
+)
+
+__all__ = ["CaptureClient", "ImageMessage", "JsonMessage", "Stream", "WireFormatError"]
+
+
+class JsonMessage:
+    def __init__(self, key: str, data: Any, t_recv_ns: int) -> None:
+        self.key, self.data, self.t_recv_ns = key, data, t_recv_ns
+
+    def __repr__(self) -> str:
+        return f"JsonMessage({self.key!r})"
+
+
+Message = ImageMessage | JsonMessage
+
+
+class Stream:
+    """Messages of one subscription, newest last, at most `buffer` kept."""
+
+    def __init__(self, session: zenoh.Session, key: str, buffer: int) -> None:
+        self.key = key
+        self.dropped = 0  # messages pushed out of the ring by newer ones
+        self.invalid = 0  # messages that did not decode
+        self.received = 0
+        self._ring: deque[zenoh.Sample] = deque(maxlen=buffer)
+        self._cond = threading.Condition()
+        self._closed = False
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # runs on a Zenoh thread: keep it short, never block
+        with self._cond:
+            if len(self._ring) == self._ring.maxlen:
+                self.dropped += 1
+            self._ring.append(sample)
+            self.received += 1
+            self._cond.notify()
+
+    def get(self, timeout: float | None = None) -> Message | None:
+        """The oldest buffered message, waiting up to `timeout` s; None if none came."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while not self._ring:
+                if self._closed:
+                    return None
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None
+                self._cond.wait(left)
+            sample = self._ring.popleft()
+        try:
+            return decode_sample(sample)
+        except WireFormatError:
+            self.invalid += 1
+            raise
+
+    def latest(self) -> Message | None:
+        """The newest buffered message (dropping older ones), or None."""
+        with self._cond:
+            if not self._ring:
+                return None
+            sample = self._ring.pop()
+            self.dropped += len(self._ring)
+            self._ring.clear()
+        return decode_sample(sample)
+
+    def __iter__(self) -> Iterator[Message]:
+        while not self._closed:
+            msg = self.get(timeout=0.2)
+            if msg is not None:
+                yield msg
+
+    def close(self) -> None:
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        self._sub.undeclare()
+
+    def __enter__(self) -> Stream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def decode_sample(sample: zenoh.Sample) -> Message:
+    t_recv = time.time_ns()
+    key = str(sample.key_expr)
+    attachment = sample.attachment
+    if attachment is None:
+        try:
+            return JsonMessage(key, json.loads(sample.payload.to_bytes()), t_recv)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise WireFormatError(f"{key}: neither an image nor JSON ({exc})") from None
+    meta = decode_attachment(attachment.to_bytes())
+    return ImageMessage(key, decode_image(sample.payload.to_bytes(), meta), meta, t_recv)
+
+
+class CaptureClient:
+    """A Zenoh session to a capture service, with the service's defaults."""
+
+    def __init__(
+        self,
+        connect: Sequence[str] | None = None,
+        listen: Sequence[str] | None = None,
+        zenoh_config: str | Path | None = None,
+        mode: str = "peer",
+        settings: ZenohConfig | None = None,
+        prefix: str = DEFAULT_PREFIX,
+    ) -> None:
+        settings = settings or client_settings(connect=connect, listen=listen, mode=mode)
+        conf = build_config(
+            settings,
+            listen=list(listen) if listen else None,
+            connect=list(connect) if connect else None,
+            config_file=Path(zenoh_config) if zenoh_config else None,
+        )
+        self.prefix = prefix
+        self.session = open_session(conf)
+        self._streams: list[Stream] = []
+
+    def subscribe(self, key: str | None = None, buffer: int = 8) -> Stream:
+        """Subscribe to a key expression (default: everything of every rig)."""
+        stream = Stream(self.session, key or f"{self.prefix}/**", buffer)
+        self._streams.append(stream)
+        return stream
+
+    def query(self, key: str, timeout: float = 2.0) -> list[Any]:
+        """JSON answers of the queryables matching `key` (camera info, control)."""
+        answers = []
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                answers.append(json.loads(reply.ok.payload.to_bytes()))
+        return answers
+
+    def camera_info(self, rig: str, camera: str, timeout: float = 2.0) -> dict[str, Any] | None:
+        answers = self.query(f"{self.prefix}/{rig}/{camera}/info", timeout)
+        return answers[0] if answers else None
+
+    def status(self, rig: str = "*", timeout: float = 2.0) -> list[dict[str, Any]]:
+        return self.query(f"{self.prefix}/{rig}/@control/status", timeout)
+
+    def close(self) -> None:
+        for stream in self._streams:
+            stream.close()
+        self._streams.clear()
+        if not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self) -> CaptureClient:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

@@ -1,0 +1,299 @@
+"""Typed service configuration, loaded from YAML.
+
+Every model forbids unknown keys and describes its fields. Validation errors name the file, the
+line and the key, so an operator can fix a config without reading code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from capture_service.errors import ConfigError
+from capture_service.frames import Backend, SyncRole
+
+# A Zenoh key chunk: rig and camera names become parts of key expressions.
+KEY_CHUNK = r"^[A-Za-z0-9_\-]+$"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_default=True)
+
+
+class ZenohConfig(_Model):
+    mode: Literal["peer", "client", "router"] = Field("peer", description="Zenoh session mode.")
+    listen: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="Endpoints to listen on. Loopback only by default.",
+    )
+    connect: list[str] = Field(default_factory=list, description="Endpoints to connect to.")
+    multicast_scouting: bool = Field(False, description="Discover peers by UDP multicast.")
+    shared_memory: bool = Field(True, description="Zero-copy transport between local sessions.")
+    config_file: Path | None = Field(
+        None, description="A Zenoh JSON5 config used as is instead of the settings above."
+    )
+    prefix: str = Field("capture", pattern=KEY_CHUNK, description="First chunk of every key.")
+    congestion_control: Literal["drop", "block"] = Field(
+        "drop",
+        description="What image publishers do when a link is congested: drop the message "
+        "(live view stays live) or block the publishing thread (nothing lost on the wire).",
+    )
+
+
+class SyncConfig(_Model):
+    tolerance_ms: float | None = Field(
+        None,
+        gt=0,
+        description="Max distance of a frame from its set's time. Default: half a period.",
+    )
+    deadline_ms: float | None = Field(
+        None, gt=0, description="How long a set waits for late cameras. Default: 1.5 periods."
+    )
+    queue_sets: int = Field(
+        4, ge=1, description="Sets buffered for the publisher; the oldest is dropped beyond this."
+    )
+
+
+class MockCameraConfig(_Model):
+    """Simulation knobs of one mock camera: faults to exercise the pipeline."""
+
+    drop_probability: float = Field(0.0, ge=0, le=1, description="Chance a frame is lost on USB.")
+    late_probability: float = Field(0.0, ge=0, le=1, description="Chance a frame arrives late.")
+    late_ms: float = Field(80.0, ge=0, description="Extra delivery delay of a late frame.")
+    disconnect_at_s: float | None = Field(
+        None, ge=0, description="Seconds after start at which the camera is unplugged."
+    )
+    disconnect_for_s: float = Field(3.0, gt=0, description="How long it stays unplugged.")
+    clock_offset_ms: float | None = Field(
+        None, description="Device clock offset; random (seeded) when unset."
+    )
+    clock_drift_ppm: float | None = Field(
+        None, description="Device clock rate error; random (seeded) within ±40 ppm when unset."
+    )
+
+
+class CameraConfig(_Model):
+    name: str = Field(pattern=KEY_CHUNK, description="Name used in topics and the viewer.")
+    serial: str = Field(min_length=1, description="Device serial number.")
+    backend: Backend = Field("mock", description="Where frames come from.")
+    width: int = Field(640, gt=0, le=4096)
+    height: int = Field(360, gt=0, le=4096)
+    fps: int = Field(30, gt=0, le=300)
+    sync_role: SyncRole = Field(
+        "none", description="Hardware sync: one master, the others slaves; none free-runs."
+    )
+    preset: Literal["high_accuracy", "default", "high_density"] = Field(
+        "high_accuracy", description="D415 visual preset."
+    )
+    mock: MockCameraConfig = Field(default_factory=MockCameraConfig)
+
+
+class MockRigConfig(_Model):
+    seed: int = Field(0, description="Seeds the scene, noise and timing: equal seeds, equal runs.")
+    truth: bool = Field(False, description="Also publish the clean depth as depth/truth.")
+    calibration: Path | None = Field(
+        None, description="Rig calibration YAML; the built-in H-frame rig when unset."
+    )
+
+
+class DenoiserConfig(_Model):
+    enabled: bool = False
+    model: Path | None = None
+    providers: list[str] = Field(default_factory=lambda: ["cpu"])
+    threads: int | None = Field(None, ge=1)
+
+
+class RecorderConfig(_Model):
+    enabled: bool = False
+    directory: Path = Path("recordings")
+
+
+class ViewerConfig(_Model):
+    mode: Literal["none", "spawn", "connect", "serve", "save"] = "none"
+    target: str | None = Field(None, description="URL for connect, file path for save.")
+    every_nth: int = Field(3, ge=1, description="Log one set in this many.")
+
+
+class ServiceConfig(_Model):
+    rig: str = Field("mock", pattern=KEY_CHUNK, description="Rig name, second chunk of every key.")
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    sync: SyncConfig = Field(default_factory=SyncConfig)
+    cameras: list[CameraConfig] = Field(min_length=1)
+    mock: MockRigConfig = Field(default_factory=MockRigConfig)
+    denoiser: DenoiserConfig = Field(default_factory=DenoiserConfig)
+    recorder: RecorderConfig = Field(default_factory=RecorderConfig)
+    viewer: ViewerConfig = Field(default_factory=ViewerConfig)
+    stats_interval_s: float = Field(5.0, gt=0, description="Period of the stats log line.")
+    status_interval_s: float = Field(1.0, gt=0, description="Period of the status topic.")
+
+    @model_validator(mode="after")
+    def _check_cameras(self) -> ServiceConfig:
+        for attr in ("name", "serial"):
+            seen: set[str] = set()
+            for cam in self.cameras:
+                value = getattr(cam, attr)
+                if value in seen:
+                    raise ValueError(f"two cameras share the {attr} {value!r}; each needs its own")
+                seen.add(value)
+        masters = [c.name for c in self.cameras if c.sync_role == "master"]
+        if len(masters) > 1:
+            raise ValueError(f"more than one sync master ({', '.join(masters)}); keep one")
+        if not masters and any(c.sync_role == "slave" for c in self.cameras):
+            raise ValueError("cameras set to sync_role slave but none is master; name one master")
+        fps = {c.fps for c in self.cameras}
+        if len(fps) > 1:
+            raise ValueError(f"cameras run at different fps {sorted(fps)}; sets need one rate")
+        return self
+
+    @property
+    def fps(self) -> int:
+        return self.cameras[0].fps
+
+    def tolerance_ns(self) -> int:
+        ms = self.sync.tolerance_ms
+        return int(ms * 1e6) if ms is not None else int(0.5e9 / self.fps)
+
+    def deadline_ns(self) -> int:
+        ms = self.sync.deadline_ms
+        return int(ms * 1e6) if ms is not None else int(1.5e9 / self.fps)
+
+
+def default_mock_config(num_cameras: int = 4) -> ServiceConfig:
+    """The built-in rig: four simulated D415s on the H-frame, cam0 the sync master."""
+    cams = [
+        CameraConfig(
+            name=f"cam{i}",
+            serial=f"MOCK{i:08d}",
+            backend="mock",
+            sync_role="master" if i == 0 else "slave",
+        )
+        for i in range(num_cameras)
+    ]
+    return ServiceConfig(cameras=cams)
+
+
+# --- loading -----------------------------------------------------------------------------------
+
+
+def load_config(path: str | Path) -> ServiceConfig:
+    """Load and validate a YAML config; relative paths inside it are taken from its folder."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found; check the path") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read config file ({exc})") from None
+    return parse_config(text, source=str(path), base_dir=path.parent)
+
+
+def parse_config(
+    text: str, source: str = "<config>", base_dir: Path | None = None
+) -> ServiceConfig:
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f"{source}:{mark.line + 1}" if mark else source
+        raise ConfigError(f"{where}: invalid YAML: {exc.problem or exc}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: invalid YAML: {exc}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"{source}:1: the config must be a mapping of keys, not {type(data).__name__}"
+        )
+    try:
+        config = ServiceConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_describe(exc, root, source)) from None
+    if base_dir is not None:
+        _resolve_paths(config, base_dir)
+    return config
+
+
+def _resolve_paths(config: ServiceConfig, base_dir: Path) -> None:
+    def fix(p: Path | None) -> Path | None:
+        return p if p is None or p.is_absolute() else base_dir / p
+
+    config.zenoh.config_file = fix(config.zenoh.config_file)
+    config.mock.calibration = fix(config.mock.calibration)
+    config.denoiser.model = fix(config.denoiser.model)
+
+
+def _describe(exc: ValidationError, root: yaml.Node | None, source: str) -> str:
+    lines = []
+    for err in exc.errors():
+        loc: Sequence[int | str] = err["loc"]
+        key = ".".join(str(p) for p in loc) or "(top level)"
+        line = _line_of(root, loc)
+        where = f"{source}:{line}" if line else source
+        if err["type"] == "extra_forbidden":
+            field = loc[-1] if loc else "?"
+            msg = f"unknown key {field!r}; remove it or check its spelling"
+            parent = ".".join(str(p) for p in loc[:-1])
+            if parent:
+                msg += f" (allowed in {parent}: {_allowed_keys(loc[:-1])})"
+            else:
+                msg += f" (allowed: {_allowed_keys(())})"
+        else:
+            msg = f"{key}: {err['msg']}"
+            if (
+                "input" in err
+                and err["type"] not in ("missing",)
+                and not isinstance(err["input"], dict | list)
+            ):
+                msg += f" (got {err['input']!r})"
+        lines.append(f"{where}: {msg}")
+    return "\n".join(lines) if len(lines) > 1 else lines[0]
+
+
+def _allowed_keys(loc: Sequence[int | str]) -> str:
+    model: Any = ServiceConfig
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        field = model.model_fields.get(part)
+        if field is None:
+            return "?"
+        ann = field.annotation
+        inner = getattr(ann, "__args__", None)
+        model = inner[0] if inner and isinstance(inner[0], type) else ann
+        if not (isinstance(model, type) and issubclass(model, BaseModel)):
+            return "?"
+    return ", ".join(model.model_fields)
+
+
+def _line_of(root: yaml.Node | None, loc: Sequence[int | str]) -> int | None:
+    """1-based line of the YAML node at `loc`, or of its deepest existing parent."""
+    node = root
+    line = node.start_mark.line + 1 if node is not None else None
+    for part in loc:
+        if isinstance(node, yaml.MappingNode):
+            for key_node, value_node in node.value:
+                if key_node.value == str(part):
+                    # an unknown key is reported at the key itself
+                    line = key_node.start_mark.line + 1
+                    node = value_node
+                    break
+            else:
+                return line
+        elif (
+            isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value)
+        ):
+            node = node.value[part]
+            line = node.start_mark.line + 1
+        else:
+            return line
+    return line
+
+
+def dump_config(config: ServiceConfig) -> dict[str, Any]:
+    """The effective config as plain data (for the `config` queryable and the logs)."""
+    return config.model_dump(mode="json")

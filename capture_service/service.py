@@ -1,0 +1,296 @@
+"""The daemon: wires sources, the sync assembler and the publishers; threads, stats, shutdown."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from capture_service import __version__
+from capture_service.config import ServiceConfig, dump_config
+from capture_service.frames import CameraInfo, Frame, FrameSet
+from capture_service.sources import CameraReader, create_sources
+from capture_service.sources.base import CameraState
+from capture_service.sync import SyncAssembler
+from capture_service.transport.keys import Keys
+from capture_service.transport.publisher import RigPublisher
+from capture_service.transport.session import build_config, open_session
+
+log = logging.getLogger(__name__)
+
+
+def _percentile(values: deque[float] | list[float], q: float) -> float | None:
+    if not values:
+        return None
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+
+
+@dataclass
+class _CameraMetrics:
+    published: int = 0
+    last_published: int = 0  # at the previous rate sample
+    fps: float = 0.0
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
+
+
+@dataclass
+class _Late:
+    frame: Frame
+    set_id: int
+
+
+class CaptureService:
+    """One rig: `start()`, then `wait()` or `stop()`. Safe to stop from a signal handler."""
+
+    def __init__(
+        self,
+        config: ServiceConfig,
+        listen: list[str] | None = None,
+        connect: list[str] | None = None,
+        zenoh_config: Path | None = None,
+    ) -> None:
+        self.config = config
+        self.keys = Keys(config.zenoh.prefix, config.rig)
+        self._zenoh_conf = build_config(
+            config.zenoh, listen=listen, connect=connect, config_file=zenoh_config
+        )
+        self._stop = threading.Event()
+        self._wake = threading.Condition()
+        self._queue: deque[FrameSet | _Late] = deque()
+        self._sets_dropped = 0
+        self._sets_published = 0
+        self._sets_last = 0
+        self._set_rate = 0.0
+        self._skew_ms: deque[float] = deque(maxlen=300)
+        self._metrics = {c.name: _CameraMetrics() for c in config.cameras}
+        self._started_ns = 0
+        self._threads: list[threading.Thread] = []
+        self.readers: list[CameraReader] = []
+        self.session: Any = None
+        self.publisher: RigPublisher | None = None
+        self.assembler = SyncAssembler(
+            [c.name for c in config.cameras],
+            config.tolerance_ns(),
+            config.deadline_ns(),
+            on_set=self._enqueue,
+            on_late=lambda frame, set_id: self._enqueue(_Late(frame, set_id)),
+        )
+
+    # --- life cycle ------------------------------------------------------------------------
+
+    def start(self) -> None:
+        sources = create_sources(self.config)
+        self.session = open_session(self._zenoh_conf)
+        try:
+            infos = [self._initial_info(s) for s in sources]
+            self.publisher = RigPublisher(
+                self.session,
+                self.keys,
+                infos,
+                congestion=self.config.zenoh.congestion_control,
+                truth=self.config.mock.truth,
+                status_provider=self.status,
+                config_provider=lambda: dump_config(self.config),
+            )
+        except BaseException:
+            self.session.close()
+            raise
+        self._started_ns = time.monotonic_ns()
+        self.readers = [CameraReader(s, self.assembler.push, self._on_state) for s in sources]
+        dispatcher = threading.Thread(target=self._dispatch, name="dispatch", daemon=True)
+        self._threads = [dispatcher]
+        dispatcher.start()
+        for reader in self.readers:
+            reader.start()
+        endpoints = self._zenoh_conf.get_json("listen/endpoints")
+        log.info(
+            "capture-service %s: rig %s, %d cameras, publishing under %s/%s/ (listening on %s)",
+            __version__,
+            self.config.rig,
+            len(self.readers),
+            self.keys.prefix,
+            self.keys.rig,
+            endpoints,
+        )
+
+    @staticmethod
+    def _initial_info(source: Any) -> CameraInfo:
+        info = getattr(source, "info", None)
+        if not isinstance(info, CameraInfo):
+            raise TypeError(f"source {source.name} has no CameraInfo before connecting")
+        return info
+
+    def wait(self, duration_s: float | None = None) -> None:
+        """Block until `stop()` (or a signal) or until `duration_s` has passed."""
+        self._stop.wait(duration_s)
+
+    def stop(self) -> None:
+        """Ask the service to stop; `close()` does the work. Signal-handler safe."""
+        self._stop.set()
+
+    def close(self) -> None:
+        """Stop readers, publish what is pending, join every thread, close the session."""
+        self._stop.set()
+        for reader in self.readers:
+            reader.stop()
+        self.assembler.flush()
+        self._closing = True
+        with self._wake:
+            self._wake.notify_all()
+        for thread in self._threads:
+            thread.join(10.0)
+        if self.publisher is not None:
+            self.publisher.close()
+            self.publisher = None
+        if self.session is not None and not self.session.is_closed():
+            self.session.close()
+        log.info(
+            "stopped: %d sets published (%d complete, %d partial), %d dropped",
+            self._sets_published,
+            self.assembler.stats.complete,
+            self.assembler.stats.partial,
+            self._sets_dropped,
+        )
+
+    def __enter__(self) -> CaptureService:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- data path -------------------------------------------------------------------------
+
+    def _enqueue(self, item: FrameSet | _Late) -> None:
+        # called from reader threads: never block
+        with self._wake:
+            if len(self._queue) >= self.config.sync.queue_sets:
+                self._queue.popleft()
+                self._sets_dropped += 1
+            self._queue.append(item)
+            self._wake.notify()
+
+    def _on_state(self, camera: str, state: CameraState, info: CameraInfo | None) -> None:
+        if self.publisher is not None and info is not None:
+            self.publisher.publish_info(info, connected=state == "streaming")
+
+    _closing = False
+
+    def _dispatch(self) -> None:
+        next_status = time.monotonic() + self.config.status_interval_s
+        next_stats = time.monotonic() + self.config.stats_interval_s
+        last_rate = time.monotonic()
+        while True:
+            with self._wake:
+                if not self._queue:
+                    if self._closing:
+                        break
+                    self._wake.wait(0.005)
+                items = list(self._queue)
+                self._queue.clear()
+            self.assembler.poll()
+            for item in items:
+                try:
+                    self._publish(item)
+                except Exception:  # one bad set must not stop the stream
+                    log.exception("publishing failed")
+            now = time.monotonic()
+            if now - last_rate >= 1.0:
+                self._update_rates(now - last_rate)
+                last_rate = now
+            if now >= next_status:
+                next_status = now + self.config.status_interval_s
+                if self.publisher is not None:
+                    self.publisher.publish_status(self.status())
+            if now >= next_stats:
+                next_stats = now + self.config.stats_interval_s
+                log.info("%s", self.stats_line())
+
+    def _publish(self, item: FrameSet | _Late) -> None:
+        pub = self.publisher
+        if pub is None:
+            return
+        if isinstance(item, _Late):
+            frames, set_id, t_sync = [item.frame], item.set_id, item.frame.t_global_ns
+        else:
+            frames, set_id, t_sync = list(item.frames.values()), item.set_id, item.t_sync_ns
+        for frame in frames:
+            t_pub = pub.publish_frame(frame, set_id, t_sync)
+            m = self._metrics[frame.camera]
+            m.published += 1
+            m.latency_ms.append((t_pub - frame.t_host_ns) / 1e6)
+        if isinstance(item, FrameSet):
+            pub.publish_frameset(item)
+            self._sets_published += 1
+            self._skew_ms.append(item.skew_ns / 1e6)
+
+    def _update_rates(self, dt: float) -> None:
+        for m in self._metrics.values():
+            m.fps = (m.published - m.last_published) / dt
+            m.last_published = m.published
+        self._set_rate = (self._sets_published - self._sets_last) / dt
+        self._sets_last = self._sets_published
+
+    # --- health ----------------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        sync = self.assembler.stats
+        cameras = {}
+        for reader in self.readers:
+            name = reader.source.name
+            m = self._metrics[name]
+            s = sync.cameras[name]
+            cameras[name] = {
+                "state": reader.state,
+                "connected": reader.state == "streaming",
+                "fps": round(m.fps, 2),
+                "published": m.published,
+                "dropped": s.dropped,
+                "late": s.late,
+                "missing_from_sets": s.missing,
+                "restarts": s.restarts,
+                "reconnects": reader.reconnects,
+                "latency_ms": {
+                    "p50": _percentile(m.latency_ms, 0.5),
+                    "p99": _percentile(m.latency_ms, 0.99),
+                },
+            }
+        return {
+            "v": 1,
+            "rig": self.config.rig,
+            "version": __version__,
+            "t_ns": time.time_ns(),
+            "uptime_s": round((time.monotonic_ns() - self._started_ns) / 1e9, 3),
+            "cameras": cameras,
+            "sets": {
+                "rate": round(self._set_rate, 2),
+                "published": self._sets_published,
+                "complete": sync.complete,
+                "partial": sync.partial,
+                "dropped": self._sets_dropped,
+                "skew_ms_p50": _percentile(self._skew_ms, 0.5),
+                "skew_ms_max": max(self._skew_ms) if self._skew_ms else None,
+            },
+            "denoiser": {"enabled": False},
+            "recorder": {"state": "off"},
+        }
+
+    def stats_line(self) -> str:
+        cams = " | ".join(
+            f"{r.source.name} {self._metrics[r.source.name].fps:4.1f} fps"
+            + ("" if r.state == "streaming" else f" ({r.state})")
+            for r in self.readers
+        )
+        lat = [v for m in self._metrics.values() for v in m.latency_ms]
+        p50, p99 = _percentile(lat, 0.5), _percentile(lat, 0.99)
+        sync = self.assembler.stats
+        lat_txt = f"{p50:.1f}/{p99:.1f} ms" if p50 is not None and p99 is not None else "-"
+        return (
+            f"{cams} | sets {self._set_rate:4.1f}/s partial {sync.partial} dropped {self._sets_dropped}"
+            f" | publish latency p50/p99 {lat_txt}"
+        )

@@ -1,0 +1,159 @@
+"""The camera abstraction every backend implements, and the reader thread that drives one.
+
+A backend only knows how to open a device, read one frame and close it. The reader thread owns
+the life cycle: it reconnects with back-off when a device goes away, and hands every frame to a
+callback that must not block.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from abc import ABC, abstractmethod
+from collections import deque
+from collections.abc import Callable
+from typing import Literal
+
+from capture_service.frames import CameraInfo, Frame
+
+log = logging.getLogger(__name__)
+
+CameraState = Literal["connecting", "streaming", "disconnected", "stopped"]
+
+
+class DeviceUnavailable(Exception):
+    """The device is not there (yet): unplugged, busy or still enumerating."""
+
+
+class DeviceLost(Exception):
+    """The device went away while streaming, or stopped delivering frames."""
+
+
+class CameraSource(ABC):
+    """One camera. `connect` and `disconnect` may be called again after a loss."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    @abstractmethod
+    def connect(self) -> CameraInfo:
+        """Open the device and start streaming. Raises DeviceUnavailable if it is not there."""
+
+    @abstractmethod
+    def read(self, timeout_s: float) -> Frame:
+        """Block until the next frame. Raises DeviceLost when none comes within `timeout_s`."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Stop streaming and release the device. Safe to call when not connected."""
+
+    def interrupt(self) -> None:  # noqa: B027 - optional hook
+        """Wake a blocked `read` or `connect` so the reader thread can stop promptly."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release everything for good (after the reader thread has stopped)."""
+
+
+class GlobalClock:
+    """Maps a camera's hardware timestamps to the host clock, like librealsense's global time.
+
+    Transport latency is always positive, so the smallest (host - device) offset seen over a
+    recent window is the best estimate of the clocks' true offset; a short window tracks drift.
+    """
+
+    def __init__(self, window: int = 30) -> None:
+        self._offsets: deque[int] = deque(maxlen=window)
+        self._last_device_ns: int | None = None
+
+    def reset(self) -> None:
+        self._offsets.clear()
+        self._last_device_ns = None
+
+    def to_host(self, t_device_ns: int, t_host_ns: int) -> int:
+        if self._last_device_ns is not None and t_device_ns < self._last_device_ns:
+            self.reset()  # the device clock restarted (device reset or reconnect)
+        self._last_device_ns = t_device_ns
+        self._offsets.append(t_host_ns - t_device_ns)
+        return t_device_ns + min(self._offsets)
+
+
+class CameraReader:
+    """One thread per camera: connect, read, hand frames on, reconnect with back-off."""
+
+    def __init__(
+        self,
+        source: CameraSource,
+        on_frame: Callable[[Frame], None],
+        on_state: Callable[[str, CameraState, CameraInfo | None], None] | None = None,
+        frame_timeout_s: float = 1.0,
+        retry_initial_s: float = 0.1,
+        retry_max_s: float = 2.0,
+    ) -> None:
+        self.source = source
+        self._on_frame = on_frame
+        self._on_state = on_state
+        self._frame_timeout_s = frame_timeout_s
+        self._retry_initial_s = retry_initial_s
+        self._retry_max_s = retry_max_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"reader-{source.name}", daemon=True)
+        self.state: CameraState = "connecting"
+        self.info: CameraInfo | None = None
+        self.reconnects = 0
+        self.errors = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        self.source.interrupt()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.warning("%s: reader thread did not stop within %.1f s", self.source.name, timeout_s)
+        else:
+            self.source.close()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def _set_state(self, state: CameraState) -> None:
+        if state != self.state:
+            self.state = state
+            if self._on_state is not None:
+                self._on_state(self.source.name, state, self.info)
+
+    def _run(self) -> None:
+        name = self.source.name
+        delay = self._retry_initial_s
+        first = True
+        while not self._stop.is_set():
+            try:
+                self.info = self.source.connect()
+            except DeviceUnavailable as exc:
+                log.debug("%s: not available (%s); retrying in %.2f s", name, exc, delay)
+                self._stop.wait(delay)
+                delay = min(delay * 2, self._retry_max_s)
+                continue
+            if not first:
+                self.reconnects += 1
+                log.info("%s: reconnected", name)
+            first = False
+            delay = self._retry_initial_s
+            self._set_state("streaming")
+            try:
+                while not self._stop.is_set():
+                    frame = self.source.read(self._frame_timeout_s)
+                    self._on_frame(frame)
+            except DeviceLost as exc:
+                if not self._stop.is_set():
+                    log.warning("%s: disconnected (%s); will reconnect", name, exc)
+                    self._set_state("disconnected")
+            except Exception:  # a bug in a backend must not kill the other cameras
+                self.errors += 1
+                log.exception("%s: reader failed; restarting the camera", name)
+                self._set_state("disconnected")
+            finally:
+                self.source.disconnect()
+        self._set_state("stopped")

@@ -1,0 +1,183 @@
+"""A model of the D415's depth errors, applied to clean rendered depth.
+
+The D415 measures disparity between two IR imagers 55 mm apart, so its errors live in the
+disparity domain: a roughly constant sub-pixel matching error, quantised to 1/32 pixel, becomes a
+depth error that grows as z^2 * subpixel / (f * baseline). Matching fails (depth 0) where the
+right imager cannot see the point (occlusion shadows), across depth edges, and where the IR image
+lacks contrast: far away the projected dots fade, and the "high accuracy" preset rejects more
+low-confidence matches. Surviving edge pixels "fly" between foreground and background.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import cv2
+import numba
+import numpy as np
+import numpy.typing as npt
+
+F32 = npt.NDArray[np.float32]
+
+BASELINE_M = 0.055
+SUBPIXEL_STEPS = 32  # disparity quantisation: 1/32 pixel
+MIN_Z_M = 0.3
+MAX_Z_M = 10.0
+IR_NOISE_DN = 1.5  # imager read noise (8-bit units, one sigma)
+POOL_SIZE = 1 << 23  # noise samples drawn once; 8 MiB, about 18 frames of 1280x720
+
+
+@dataclass(frozen=True)
+class Preset:
+    subpixel: float  # RMS disparity error, pixels
+    contrast_threshold: float  # minimum local IR standard deviation (8-bit units) for a match
+    edge_invalid: float  # share of depth-edge pixels that come out invalid (the rest fly)
+    confidence_noise: float  # spatially correlated jitter of the confidence test
+
+
+PRESETS: dict[str, Preset] = {
+    "high_accuracy": Preset(
+        subpixel=0.06, contrast_threshold=12.5, edge_invalid=0.9, confidence_noise=3.0
+    ),
+    "default": Preset(
+        subpixel=0.08, contrast_threshold=9.0, edge_invalid=0.6, confidence_noise=2.5
+    ),
+    "high_density": Preset(
+        subpixel=0.1, contrast_threshold=6.0, edge_invalid=0.3, confidence_noise=2.0
+    ),
+}
+
+
+class D415DepthModel:
+    """Turns clean depth + IR of one camera into what a D415 would report."""
+
+    def __init__(self, fx: float, width: int, height: int, preset: str) -> None:
+        self.preset = PRESETS[preset]
+        self.fb = float(fx * BASELINE_M)  # disparity (px) x depth (m)
+        self.width, self.height = width, height
+        self._low = (max(2, width // 8), max(2, height // 8))  # correlated noise grid (w, h)
+        self._frame = width * height
+
+    def apply(
+        self, depth: npt.NDArray[np.uint16], ir: npt.NDArray[np.uint8], rng: np.random.Generator
+    ) -> npt.NDArray[np.uint16]:
+        """Clean depth `(H, W)` (z16 mm, 0 = nothing) and clean IR `(H, W)` -> the sensor's z16
+        depth `(H, W)` in millimetres. Adds the imager's read noise to `ir` in place."""
+        p = self.preset
+        h, w = self.height, self.width
+        # matching confidence: local IR contrast (12x12 window), at half resolution
+        small = cv2.resize(ir, (w // 2, h // 2), interpolation=cv2.INTER_AREA).astype(np.float32)
+        mean = cv2.blur(small, (6, 6))
+        mean_sq = cv2.blur(small * small, (6, 6))
+        contrast = np.asarray(cv2.sqrt(cv2.max(mean_sq - mean * mean, 0.0)), dtype=np.float32)
+        contrast += p.confidence_noise * self._upsampled_grid(rng, (w // 2, h // 2))
+        corr = self._upsampled_grid(rng, (w, h))
+        # per-pixel randomness: contiguous cuts at fresh offsets from a pool drawn once
+        fine_pool, uniform_pool = _noise_pools()
+        a, b = (int(v) for v in rng.integers(0, POOL_SIZE - 2 * self._frame, size=2))
+        fine = fine_pool[a : a + 2 * self._frame].reshape(2, h, w)
+        uniform = uniform_pool[b : b + self._frame].reshape(h, w)
+        noisy = np.empty((h, w), np.uint16)
+        _sensor(
+            depth, ir, contrast, corr, fine, uniform, self.fb, p.subpixel,
+            p.contrast_threshold, p.edge_invalid, IR_NOISE_DN, noisy,
+        )  # fmt: skip
+        return noisy
+
+    def _upsampled_grid(self, rng: np.random.Generator, size: tuple[int, int]) -> F32:
+        """Unit noise on a coarse grid, resized to `size` (w, h): matching windows make the
+        errors spatially correlated."""
+        grid = rng.standard_normal((self._low[1], self._low[0]), dtype=np.float32)
+        return np.asarray(cv2.resize(grid, size), dtype=np.float32)
+
+
+@functools.cache
+def _noise_pools() -> tuple[npt.NDArray[np.int8], npt.NDArray[np.uint8]]:
+    """Standard-normal noise in 1/32 sigma steps, and uniform bytes, shared by all cameras."""
+    rng = np.random.default_rng(0x0415)
+    fine = np.clip(np.rint(rng.standard_normal(POOL_SIZE, dtype=np.float32) * 32), -127, 127)
+    return fine.astype(np.int8), rng.integers(0, 256, POOL_SIZE, dtype=np.uint8)
+
+
+@numba.njit(inline="always")
+def _metres(mm: np.uint16, far_cap: np.float32) -> np.float32:  # pragma: no cover - compiled
+    """z16 millimetres to metres; "no surface" (0) becomes far away."""
+    return far_cap if mm == 0 else np.float32(mm) * np.float32(0.001)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _sensor(
+    depth_mm: npt.NDArray[np.uint16],
+    ir: npt.NDArray[np.uint8],
+    contrast: F32,
+    corr: F32,
+    fine: npt.NDArray[np.int8],
+    uniform: npt.NDArray[np.uint8],
+    fb: float,
+    subpixel: float,
+    contrast_threshold: float,
+    edge_invalid: float,
+    ir_noise: float,
+    out: npt.NDArray[np.uint16],
+) -> None:  # pragma: no cover - compiled
+    """The per-pixel D415 model, a few passes per row (see the module docstring).
+
+    `corr` `(H, W)` is correlated unit noise; `fine` `(2, H, W)` is per-pixel noise in 1/32
+    sigma steps (disparity, IR); `uniform` `(H, W)` is uniform bytes for the edge decision."""
+    h, w = depth_mm.shape
+    ch, cw = contrast.shape
+    f32 = np.float32
+    fb32, thr = f32(fb), f32(contrast_threshold)
+    far_cap, z_min, z_max = f32(2.0 * MAX_Z_M), f32(MIN_Z_M), f32(MAX_Z_M)
+    steps, mm_fb = f32(SUBPIXEL_STEPS), f32(fb * 1000.0)
+    sub_corr, sub_fine = f32(0.6 * subpixel), f32(0.8 * subpixel / 32.0)
+    sigma_ir = f32(ir_noise / 32.0)
+    invalid_byte = int(edge_invalid * 256.0)
+    disp = np.empty(w, np.float32)
+    valid = np.empty(w, np.bool_)
+    col_min = np.empty(w + 2, np.float32)
+    col_max = np.empty(w + 2, np.float32)
+    for y in range(h):
+        up, down = max(0, y - 1), min(h - 1, y + 1)
+        for x in range(w):
+            z = _metres(depth_mm[y, x], far_cap)
+            zu = _metres(depth_mm[up, x], far_cap)
+            zd = _metres(depth_mm[down, x], far_cap)
+            col_min[x + 1] = min(z, min(zu, zd))
+            col_max[x + 1] = max(z, max(zu, zd))
+            disp[x] = fb32 / z
+            valid[x] = (z > z_min) & (z < z_max)
+            val = f32(ir[y, x]) + sigma_ir * f32(fine[1, y, x]) + f32(0.5)
+            ir[y, x] = np.uint8(min(f32(255.0), max(f32(0.0), val)))
+        col_min[0], col_max[0] = col_min[1], col_max[1]
+        col_min[w + 1], col_max[w + 1] = col_min[w], col_max[w]
+        # right to left, so the running minimum of u = x - d covers every pixel to the right: a
+        # pixel is in an occlusion shadow when a nearer surface there maps to its right-image
+        # column
+        run_min = f32(np.inf)
+        for x in range(w - 1, -1, -1):
+            u = f32(x) - disp[x]
+            valid[x] = valid[x] & (run_min >= u - f32(0.5))
+            run_min = min(run_min, u)
+        cy = min(y // 2, ch - 1)
+        for x in range(w):
+            if not (valid[x] and contrast[cy, min(x // 2, cw - 1)] > thr):
+                out[y, x] = 0
+                continue
+            z = _metres(depth_mm[y, x], far_cap)
+            near = min(col_min[x], min(col_min[x + 1], col_min[x + 2]))
+            far = max(col_max[x], max(col_max[x + 1], col_max[x + 2]))
+            d = disp[x]
+            # depth edges (the 3x3 neighbourhood spans more than 4 % of the depth) either vanish
+            # or fly: land between the nearest and farthest surface around them
+            if far - near > f32(0.04) * z:
+                roll = int(uniform[y, x])
+                if roll < invalid_byte:
+                    out[y, x] = 0
+                    continue
+                share = f32(roll - invalid_byte) / f32(max(1, 256 - invalid_byte))
+                d = fb32 / (near + (far - near) * share)
+            d += sub_corr * corr[y, x] + sub_fine * f32(fine[0, y, x])
+            d = np.floor(d * steps + f32(0.5)) / steps  # sub-pixel quantisation
+            out[y, x] = np.uint16(min(f32(65535.0), mm_fb / d + f32(0.5))) if d > 0 else 0

@@ -1,0 +1,358 @@
+"""The mock rig: simulated D415 cameras watching the synthetic scene, with realistic timing.
+
+Each camera has its own clock (offset, drift, jitter) and a USB link with latency. A hardware-
+synchronised rig (one `master`, the others `slave`) triggers every camera from the master's frame
+clock, so frame boundaries agree within tens of microseconds even though the cameras' timestamps
+drift apart; free-running cameras (`none`) run at their own slightly different rates.
+
+Every random choice of frame j of camera i comes from a generator seeded by (seed, i, j), so a
+frame's pixels, timing jitter and faults are reproducible from the seed alone.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from capture_service.calibration import CameraCalibration, load_rig_calibration
+from capture_service.config import CameraConfig, ServiceConfig
+from capture_service.frames import CameraInfo, Frame
+from capture_service.sources.base import CameraSource, DeviceLost, DeviceUnavailable, GlobalClock
+from capture_service.sources.mock.d415 import MAX_Z_M, MIN_Z_M, D415DepthModel
+from capture_service.sources.mock.render import CameraRenderer
+from capture_service.sources.mock.scene import Scene
+
+log = logging.getLogger(__name__)
+
+START_LEAD_NS = 300_000_000  # cameras connect before the first trigger
+READOUT_NS = 8_000_000  # from the start of exposure until the frame leaves the camera
+USB_BASE_NS = 900_000  # fastest USB transfer + driver hand-over
+USB_JITTER_NS = 400_000  # mean of the exponential extra delay
+TRIGGER_JITTER_NS = 15_000  # a slave's response to the sync pulse (one sigma)
+DEPTH_SCALE = 0.001
+
+
+@dataclass(frozen=True)
+class MockFrame:
+    """What a mock camera captures for trigger j, before delivery."""
+
+    depth: npt.NDArray[np.uint16]  # (H, W) z16 millimetres
+    ir: npt.NDArray[np.uint8]  # (H, W)
+    truth: npt.NDArray[np.uint16]  # (H, W) clean depth, millimetres
+    t_capture_ns: int  # true trigger time, host monotonic clock
+    dropped: bool  # lost on the link
+    late_ns: int  # extra delivery delay
+
+
+class MockRig:
+    """Shared world, clock and calibration of all mock cameras of one service config."""
+
+    def __init__(self, config: ServiceConfig) -> None:
+        self.config = config
+        self.seed = config.mock.seed
+        self.truth = config.mock.truth
+        self.calibration = load_rig_calibration(config.mock.calibration)
+        self.scene = Scene(self.seed)
+        self.period_ns = 1e9 / config.fps
+        self._render_cond = threading.Condition()
+        self._render_thread: threading.Thread | None = None
+        self._render_stop = False
+        self._users = 0
+        self.start_ns = time.monotonic_ns() + START_LEAD_NS  # trigger 0 (reset once prepared)
+        cams = config.cameras
+        self.synchronised = any(c.sync_role == "master" for c in cams)
+        self.cameras = [
+            MockCamera(self, cam, index, self.calibration.camera(cam.name))
+            for index, cam in enumerate(cams)
+            if cam.backend == "mock"
+        ]
+        master = next((c for c in self.cameras if c.config.sync_role == "master"), None)
+        self.master_drift = master.drift if master is not None else 0.0
+        for cam in self.cameras:  # the slow part (casting the static room) before the clock starts
+            cam.prepare()
+        self.start_ns = time.monotonic_ns() + START_LEAD_NS  # trigger 0
+        self.wall_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+
+    # --- rendering --------------------------------------------------------------------------
+    # One thread renders every camera's frames, ahead of their triggers and back to back. On a
+    # small machine this costs far less CPU than four threads each waking to render: a core
+    # that wakes from idle runs the first milliseconds of work at a fraction of its speed.
+
+    def acquire(self) -> None:
+        with self._render_cond:
+            self._users += 1
+            if self._render_thread is None:
+                self._render_stop = False
+                self._render_thread = threading.Thread(
+                    target=self._render_loop, name="mock-render", daemon=True
+                )
+                self._render_thread.start()
+
+    def release(self) -> None:
+        with self._render_cond:
+            self._users -= 1
+            if self._users > 0 or self._render_thread is None:
+                return
+            thread, self._render_thread = self._render_thread, None
+            self._render_stop = True
+            self._render_cond.notify_all()
+        thread.join(5.0)
+
+    def wake_renderer(self) -> None:
+        with self._render_cond:
+            self._render_cond.notify_all()
+
+    def _render_loop(self) -> None:
+        lookahead = int(self.period_ns)
+        while True:
+            with self._render_cond:
+                if self._render_stop:
+                    return
+                todo = [c for c in self.cameras if c.wants_render()]
+                due = min((c.next_render_time_ns() for c in todo), default=None)
+                now = time.monotonic_ns()
+                if due is None or due - now > lookahead:
+                    wait = 0.05 if due is None else (due - now - lookahead) / 1e9
+                    self._render_cond.wait(wait)
+                    continue
+            # everything due within the look-ahead, in trigger order, as one burst
+            for cam in sorted(todo, key=lambda c: c.next_render_time_ns()):
+                if cam.next_render_time_ns() - now <= lookahead:
+                    cam.render_next()
+
+    def wall_ns(self, mono_ns: int) -> int:
+        return mono_ns + self.wall_minus_mono_ns
+
+    def scene_time_s(self, t_capture_ns: int) -> float:
+        return (t_capture_ns - self.start_ns) / 1e9
+
+
+class MockCamera(CameraSource):
+    """One simulated D415."""
+
+    def __init__(
+        self, rig: MockRig, config: CameraConfig, index: int, calib: CameraCalibration
+    ) -> None:
+        super().__init__(config.name)
+        self.rig = rig
+        self.config = config
+        self.index = index
+        clock_rng = np.random.default_rng([rig.seed, index, 0xC10C])
+        self.drift = (
+            config.mock.clock_drift_ppm
+            if config.mock.clock_drift_ppm is not None
+            else clock_rng.uniform(-40, 40)
+        ) * 1e-6
+        self.clock_offset_ns = int(
+            (
+                config.mock.clock_offset_ms
+                if config.mock.clock_offset_ms is not None
+                else clock_rng.uniform(500, 5000)
+            )
+            * 1e6
+        )
+        self.phase_ns = float(clock_rng.uniform(0, rig.period_ns))  # free-running start offset
+        intr = calib.intrinsics.scaled(config.width, config.height)
+        self.info = CameraInfo(
+            name=config.name,
+            serial=config.serial,
+            width=config.width,
+            height=config.height,
+            fps=config.fps,
+            depth_scale=DEPTH_SCALE,
+            intrinsics=intr,
+            T_rig_camera=calib.T_rig_camera,
+            sync_role=config.sync_role,
+            firmware=calib.firmware,
+            backend="mock",
+        )
+        self._renderer: CameraRenderer | None = None
+        self._model: D415DepthModel | None = None
+        self._interrupt = threading.Event()
+        self._rendered: dict[int, MockFrame] = {}  # by trigger index, filled by the rig's renderer
+        self._render_j = 0
+        self._frame_ready = threading.Condition()
+        self._acquired = False
+        self._connected = False
+        self._epoch = 0
+        self._next_j = 0
+        self._first_j = 0
+        self._connect_ns = 0
+        self._clock = GlobalClock()
+
+    # --- the simulated hardware ---------------------------------------------------------------
+
+    @property
+    def triggered(self) -> bool:
+        """Whether the master's sync pulse drives this camera's frame timing."""
+        return self.rig.synchronised and self.config.sync_role in ("master", "slave")
+
+    def trigger_time_ns(self, j: int) -> int:
+        """Nominal start of exposure of frame j (host monotonic clock), without jitter."""
+        if self.triggered:
+            return self.rig.start_ns + round(j * self.rig.period_ns * (1 + self.rig.master_drift))
+        return self.rig.start_ns + round(self.phase_ns + j * self.rig.period_ns * (1 + self.drift))
+
+    def unplugged(self, mono_ns: int) -> bool:
+        """Whether the fault config has this camera unplugged at host monotonic time `mono_ns`."""
+        faults = self.config.mock
+        if faults.disconnect_at_s is None:
+            return False
+        t = (mono_ns - self.rig.start_ns) / 1e9
+        return faults.disconnect_at_s <= t < faults.disconnect_at_s + faults.disconnect_for_s
+
+    def prepare(self) -> None:
+        """Cast the static scene and set up the sensor model (a few hundred ms per camera)."""
+        intr = self.info.intrinsics
+        self._renderer = CameraRenderer(self.rig.scene, intr, self.info.T_rig_camera)
+        self._model = D415DepthModel(intr.fx, intr.width, intr.height, self.config.preset)
+        self.capture(0)  # compiles the kernels on first use
+
+    def capture(self, j: int) -> MockFrame:
+        """Simulate trigger j: the frame's pixels, its exact capture time and its faults."""
+        renderer, model = self._renderer, self._model
+        if renderer is None or model is None:
+            raise RuntimeError("MockCamera.prepare() has not run")
+        rng = np.random.default_rng([self.rig.seed, self.index, j])
+        jitter = rng.normal(0, TRIGGER_JITTER_NS) if self.config.sync_role == "slave" else 0.0
+        t_capture = self.trigger_time_ns(j) + int(jitter)
+        clean, ir = renderer.render(self.rig.scene_time_s(self.trigger_time_ns(j)))
+        depth = model.apply(clean, ir, rng)
+        # the truth is the clean depth wherever the sensor could measure at all
+        truth = np.where((clean >= MIN_Z_M * 1000) & (clean <= MAX_Z_M * 1000), clean, 0).astype(
+            np.uint16
+        )
+        faults = self.config.mock
+        dropped = bool(rng.random() < faults.drop_probability)
+        late = int(faults.late_ms * 1e6) if rng.random() < faults.late_probability else 0
+        return MockFrame(depth, ir, truth, t_capture, dropped, late)
+
+    def wants_render(self) -> bool:
+        """Whether the renderer should produce this camera's next frame (at most two ahead)."""
+        return self._connected and self._render_j < self._next_j + 2
+
+    def next_render_time_ns(self) -> int:
+        return self.trigger_time_ns(self._render_j)
+
+    def render_next(self) -> None:
+        j = self._render_j
+        shot = self.capture(j)
+        with self._frame_ready:
+            if j == self._render_j:  # unless a reconnect moved on meanwhile
+                self._rendered[j] = shot
+                self._render_j = j + 1
+                self._frame_ready.notify_all()
+
+    def _take(self, j: int, deadline_ns: int) -> MockFrame | None:
+        with self._frame_ready:
+            while j not in self._rendered:
+                left = (deadline_ns - time.monotonic_ns()) / 1e9
+                if left <= 0 or self._interrupt.is_set():
+                    return None
+                self._frame_ready.wait(min(left, 0.05))
+            for old in [k for k in self._rendered if k < j]:
+                del self._rendered[old]
+            return self._rendered.pop(j)
+
+    # --- CameraSource ------------------------------------------------------------------------
+
+    def connect(self) -> CameraInfo:
+        now = time.monotonic_ns()
+        if self.unplugged(now):
+            raise DeviceUnavailable(f"mock camera {self.name} ({self.config.serial}) is unplugged")
+        self._interrupt.clear()
+        self._epoch += 1
+        self._connect_ns = now
+        self._clock.reset()
+        # the first trigger this connection sees; before the rig starts, that is trigger 0
+        j = 0
+        while self.trigger_time_ns(j) < now:
+            j += max(1, int((now - self.trigger_time_ns(j)) / self.rig.period_ns))
+        with self._frame_ready:
+            self._next_j = self._first_j = self._render_j = j
+            self._rendered.clear()
+        self._connected = True
+        if not self._acquired:
+            self._acquired = True
+            self.rig.acquire()
+        self.rig.wake_renderer()
+        return self.info
+
+    def _device_time_ns(self, t_capture_ns: int) -> int:
+        """The camera's own timestamp: its clock starts at power-on and runs at its own rate."""
+        offset = (
+            self.clock_offset_ns if self._epoch == 1 else self.clock_offset_ns // 7 * self._epoch
+        )
+        return offset + round((t_capture_ns - self._connect_ns) * (1 + self.drift))
+
+    def read(self, timeout_s: float) -> Frame:
+        if not self._connected:
+            raise DeviceLost("not connected")
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        while True:
+            j = self._next_j
+            t_nominal = self.trigger_time_ns(j)
+            if self.unplugged(t_nominal):
+                # the camera is gone: nothing arrives until the read times out
+                self._sleep_until(deadline)
+                self._connected = False
+                raise DeviceLost(f"no frame for {timeout_s:.1f} s")
+            if t_nominal + READOUT_NS > deadline:
+                self._sleep_until(deadline)
+                raise DeviceLost(f"no frame for {timeout_s:.1f} s")
+            shot = self._take(j, deadline)
+            if shot is None:
+                raise DeviceLost("interrupted" if self._interrupt.is_set() else "renderer stalled")
+            self._next_j = j + 1
+            self.rig.wake_renderer()
+            if shot.dropped:
+                continue
+            rng = np.random.default_rng([self.rig.seed, self.index, j, 0x05B])
+            latency = USB_BASE_NS + int(rng.exponential(USB_JITTER_NS)) + shot.late_ns
+            if not self._sleep_until(shot.t_capture_ns + READOUT_NS + latency):
+                raise DeviceLost("interrupted")
+            t_host = time.time_ns()
+            t_device = self._device_time_ns(shot.t_capture_ns)
+            return Frame(
+                camera=self.name,
+                serial=self.config.serial,
+                depth=shot.depth,
+                ir=shot.ir,
+                depth_scale=DEPTH_SCALE,
+                frame_number=j - self._first_j if self._epoch > 1 else j,
+                t_device_ns=t_device,
+                t_global_ns=self._clock.to_host(t_device, t_host),
+                t_host_ns=t_host,
+                intrinsics=self.info.intrinsics,
+                truth=shot.truth if self.rig.truth else None,
+            )
+
+    def disconnect(self) -> None:
+        self._connected = False
+
+    def interrupt(self) -> None:
+        self._interrupt.set()
+        with self._frame_ready:
+            self._frame_ready.notify_all()
+
+    def close(self) -> None:
+        self._connected = False
+        if self._acquired:
+            self._acquired = False
+            self.rig.release()
+
+    def _sleep_until(self, mono_ns: int) -> bool:
+        """Sleep until the host monotonic time `mono_ns`; False if interrupted."""
+        delay = (mono_ns - time.monotonic_ns()) / 1e9
+        if delay > 0:
+            return not self._interrupt.wait(delay)
+        return not self._interrupt.is_set()
+
+
+def create_mock_sources(config: ServiceConfig) -> list[CameraSource]:
+    return list(MockRig(config).cameras)

@@ -1,0 +1,266 @@
+"""The mock rig's synthetic world: a furnished room, floating balloons and a walking person.
+
+Coordinates are the rig frame (metres, z up, floor at z = 0, y into the scene). Everything is
+rendered by ray casting against analytic shapes. The static room is cast once per camera; each
+frame only the moving shapes are cast, inside their screen bounding boxes.
+
+Surface texture and the emitters' dot pattern are functions of the 3D surface point, so a point
+looks the same from every camera: the property the self-supervised photometric loss relies on.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from capture_service.frames import Intrinsics
+
+F32 = npt.NDArray[np.float32]
+
+ROOM_MIN = np.array([-2.6, -0.6, 0.0])  # the room's inner walls, floor and ceiling
+ROOM_MAX = np.array([2.6, 4.6, 2.9])
+
+# Static furniture: axis-aligned boxes (min corner, max corner, albedo).
+BOXES: tuple[tuple[tuple[float, float, float], tuple[float, float, float], float], ...] = (
+    ((-1.7, 3.0, 0.0), (-0.8, 3.7, 0.75), 0.55),  # table
+    ((1.1, 1.8, 0.0), (1.6, 2.3, 0.5), 0.7),  # crate
+    ((1.7, 3.9, 0.0), (2.5, 4.5, 1.9), 0.45),  # cabinet
+    ((-2.5, 1.2, 0.0), (-2.1, 2.4, 0.45), 0.6),  # bench
+)
+
+
+@dataclass(frozen=True)
+class Sphere:
+    center: npt.NDArray[np.float64]  # (3,)
+    radius: float
+    albedo: float
+
+
+@dataclass(frozen=True)
+class Capsule:
+    a: npt.NDArray[np.float64]  # (3,) segment end
+    b: npt.NDArray[np.float64]  # (3,) segment end
+    radius: float
+    albedo: float
+
+
+Primitive = Sphere | Capsule
+
+
+@dataclass(frozen=True)
+class _Balloon:
+    """A sphere floating on a Lissajous path: centre + amp * sin(2 pi freq t + phase)."""
+
+    radius: float
+    albedo: float
+    amp: npt.NDArray[np.float64]  # (3,)
+    freq: npt.NDArray[np.float64]  # (3,)
+    phase: npt.NDArray[np.float64]  # (3,)
+    centre: npt.NDArray[np.float64]  # (3,)
+
+
+def _hash3(
+    ix: npt.NDArray[np.int64], iy: npt.NDArray[np.int64], iz: npt.NDArray[np.int64]
+) -> npt.NDArray[np.uint32]:
+    h = (ix * 73856093) ^ (iy * 19349663) ^ (iz * 83492791)
+    h = (h ^ (h >> 13)) * 1274126177
+    return (h ^ (h >> 16)).astype(np.uint32)
+
+
+# The emitters' dot pattern, modelled as one virtual projector at the frame's centre: a dot is a
+# projector ray, so where it lands depends only on the surface, not on who looks at it.
+PROJECTOR_POS = np.array([0.0, 0.0, 1.3])
+_TEX = 4096  # pattern texels across the projector's field of view
+_TEX_SPAN = 3.6  # tangent-plane extent covered (about ±60 degrees)
+_DOT_SPACING = 10  # texels between neighbouring dots (about 2.2 cm at 2.6 m)
+
+
+@functools.cache
+def _dot_texture() -> npt.NDArray[np.float32]:
+    """A (TEX, TEX) image of random Gaussian dots in [0, 1], one per grid cell, half present."""
+    rng = np.random.default_rng(0x0D07)
+    n = _TEX // _DOT_SPACING
+    grid = np.arange(n) * _DOT_SPACING
+    ys, xs = np.meshgrid(grid, grid, indexing="ij")
+    jitter = rng.integers(2, _DOT_SPACING - 2, size=(2, n, n))
+    keep = rng.random((n, n)) < 0.5
+    impulses = np.zeros((_TEX, _TEX), np.float32)
+    impulses[(ys + jitter[0])[keep], (xs + jitter[1])[keep]] = 1.0
+    dots = cv2.GaussianBlur(impulses, (0, 0), sigmaX=1.4)
+    return (dots / dots.max()).astype(np.float32)
+
+
+def dot_pattern(points: F32) -> F32:
+    """Projected-dot intensity in [0, 1] at world points `(..., 3)`."""
+    tex = _dot_texture()
+    d = points - PROJECTOR_POS.astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_y = np.float32(_TEX / _TEX_SPAN) / d[..., 1]
+    u = d[..., 0] * inv_y + np.float32(_TEX / 2)
+    v = d[..., 2] * inv_y + np.float32(_TEX / 2)
+    inside = (d[..., 1] > 0) & (u >= 0) & (u < _TEX) & (v >= 0) & (v < _TEX)
+    iu = np.where(inside, u, 0).astype(np.int32)
+    iv = np.where(inside, v, 0).astype(np.int32)
+    return np.where(inside, tex[iv, iu], 0.0).astype(np.float32)
+
+
+def _value_noise(u: F32, v: F32, seed: int) -> F32:
+    """Smooth 2D lattice noise in [0, 1] (texture detail for walls and floor)."""
+    iu, iv = np.floor(u), np.floor(v)
+    fu, fv = u - iu, v - iv
+    fu, fv = fu * fu * (3 - 2 * fu), fv * fv * (3 - 2 * fv)
+    iu64, iv64 = iu.astype(np.int64), iv.astype(np.int64)
+    z = np.full_like(iu64, seed)
+
+    def corner(du: int, dv: int) -> F32:
+        return (_hash3(iu64 + du, iv64 + dv, z) & 0xFFFF).astype(np.float32) / 65535.0
+
+    top = corner(0, 0) * (1 - fu) + corner(1, 0) * fu
+    bottom = corner(0, 1) * (1 - fu) + corner(1, 1) * fu
+    return (top * (1 - fv) + bottom * fv).astype(np.float32)
+
+
+class Scene:
+    """The animated world. `primitives(t)` gives the moving shapes at time t (seconds)."""
+
+    def __init__(self, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.seed = seed
+        # balloons: Lissajous paths through the capture volume around (0, 2.6, 1.2)
+        self._balloons = [
+            _Balloon(
+                radius=float(rng.uniform(0.14, 0.22)),
+                albedo=float(rng.uniform(0.6, 0.85)),
+                amp=rng.uniform([0.5, 0.3, 0.25], [0.9, 0.6, 0.45]),
+                freq=rng.uniform(0.15, 0.4, size=3),
+                phase=rng.uniform(0, 2 * math.pi, size=3),
+                centre=np.array(
+                    [rng.uniform(-0.6, 0.6), rng.uniform(2.2, 3.0), rng.uniform(1.0, 1.6)]
+                ),
+            )
+            for _ in range(3)
+        ]
+        self._person_phase = float(rng.uniform(0, 2 * math.pi))
+
+    # --- static part -------------------------------------------------------------------------
+
+    @staticmethod
+    def cast_static(origin: npt.NDArray[np.float64], dirs: F32) -> tuple[F32, F32, F32]:
+        """Cast unit rays `(H, W, 3)` from `origin` at the room and its furniture.
+
+        Returns the ray distance `(H, W)`, the albedo `(H, W)` and the cosine of incidence `(H, W)`.
+        """
+        o = origin.astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / dirs
+            # inside the room: the exit distance through each pair of walls
+            far = np.where(
+                dirs > 0,
+                (ROOM_MAX.astype(np.float32) - o) * inv,
+                (ROOM_MIN.astype(np.float32) - o) * inv,
+            )
+        far = np.where(np.isfinite(far), far, np.inf).astype(np.float32)
+        axis = np.argmin(far, axis=-1)
+        dist = np.take_along_axis(far, axis[..., None], axis=-1)[..., 0]
+        normal_axis = axis
+        box_albedo = np.zeros(dist.shape, np.float32)
+        hit_box = np.zeros(dist.shape, bool)
+        for lo, hi, box_value in BOXES:
+            lo_a, hi_a = np.array(lo, np.float32), np.array(hi, np.float32)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t1, t2 = (lo_a - o) * inv, (hi_a - o) * inv
+            t_near_axes = np.where(np.isnan(t1), -np.inf, np.minimum(t1, t2))
+            t_far = np.nanmin(np.maximum(t1, t2), axis=-1)
+            near_axis = np.argmax(t_near_axes, axis=-1)
+            t_near = np.take_along_axis(t_near_axes, near_axis[..., None], axis=-1)[..., 0]
+            hit = (t_near <= t_far) & (t_near > 0) & (t_near < dist)
+            dist = np.where(hit, t_near, dist)
+            normal_axis = np.where(hit, near_axis, normal_axis)
+            box_albedo = np.where(hit, box_value, box_albedo)
+            hit_box |= hit
+        points = o + dirs * dist[..., None]
+        cos = np.abs(np.take_along_axis(dirs, normal_axis[..., None], axis=-1)[..., 0])
+        stripes = 0.85 + 0.15 * np.sign(np.sin(points[..., 2] * 40.0))
+        albedo = np.where(hit_box, box_albedo * stripes, Scene._room_albedo(points, normal_axis))
+        return dist.astype(np.float32), albedo.astype(np.float32), cos.astype(np.float32)
+
+    @staticmethod
+    def _room_albedo(points: F32, normal_axis: npt.NDArray[np.int64]) -> F32:
+        x, y, z = points[..., 0], points[..., 1], points[..., 2]
+        # floor: 40 cm tiles with grain; walls: plaster with faint blotches and a poster
+        tiles = ((np.floor(x / 0.4) + np.floor(y / 0.4)) % 2).astype(np.float32)
+        floor = 0.35 + 0.2 * tiles + 0.15 * _value_noise(x * 12, y * 12, 1)
+        wall_u = np.where(normal_axis == 0, y, x)
+        wall = 0.55 + 0.1 * _value_noise(wall_u * 3, z * 3, 2)
+        poster = (normal_axis == 1) & (np.abs(x - 0.3) < 0.6) & (np.abs(z - 1.5) < 0.45)
+        wall = np.where(poster, 0.3 + 0.6 * _value_noise(wall_u * 25, z * 25, 3), wall)
+        return np.where(normal_axis == 2, floor, wall).astype(np.float32)
+
+    # --- moving part ---------------------------------------------------------------------------
+
+    def primitives(self, t: float) -> list[Primitive]:
+        prims: list[Primitive] = []
+        for b in self._balloons:
+            c = b.centre + b.amp * np.sin(2 * math.pi * b.freq * t + b.phase)
+            prims.append(Sphere(c, b.radius, b.albedo))
+        prims.extend(self._person(t))
+        return prims
+
+    def _person(self, t: float) -> list[Primitive]:
+        """A 1.75 m person facing the rig, pacing left and right, swinging arms and legs."""
+        w = 2 * math.pi * 0.1
+        base = np.array([0.35 + 0.5 * math.sin(w * t + self._person_phase), 3.0, 0.0])
+        swing = 0.45 * math.sin(2 * math.pi * 0.8 * t)  # radians-ish: forward/back along y
+        hip, shoulder = base + [0, 0, 0.92], base + [0, 0, 1.42]
+        parts: list[Primitive] = [
+            Sphere(base + [0, 0, 1.64], 0.11, 0.6),  # head
+            Capsule(base + [0, 0, 0.95], base + [0, 0, 1.38], 0.17, 0.4),  # torso
+        ]
+        for sgn in (-1.0, 1.0):
+            h = hip + [sgn * 0.1, 0, 0]
+            parts.append(Capsule(h, h + [0, 0.35 * sgn * swing, -0.84], 0.075, 0.35))  # leg
+            s = shoulder + [sgn * 0.24, 0, 0]
+            parts.append(Capsule(s, s + [0, -0.4 * sgn * swing, -0.62], 0.05, 0.55))  # arm
+        return parts
+
+
+def bounding_sphere(prim: Primitive) -> tuple[npt.NDArray[np.float64], float]:
+    if isinstance(prim, Sphere):
+        return prim.center, prim.radius
+    mid = 0.5 * (prim.a + prim.b)
+    return mid, 0.5 * float(np.linalg.norm(prim.b - prim.a)) + prim.radius
+
+
+def screen_bbox(
+    prim: Primitive, T_rig_camera: npt.NDArray[np.float64], intr: Intrinsics
+) -> tuple[int, int, int, int] | None:
+    """Pixel box (x0, y0, x1, y1) that contains the primitive's image, or None if off screen."""
+    if isinstance(prim, Capsule):
+        boxes = [
+            screen_bbox(Sphere(e, prim.radius, 0.0), T_rig_camera, intr) for e in (prim.a, prim.b)
+        ]
+        box_a, box_b = boxes
+        if box_a is None or box_b is None:
+            return None if box_a is None and box_b is None else (0, 0, intr.width, intr.height)
+        (a0, a1, a2, a3), (b0, b1, b2, b3) = box_a, box_b
+        return min(a0, b0), min(a1, b1), max(a2, b2), max(a3, b3)
+    centre, radius = bounding_sphere(prim)
+    R, p = T_rig_camera[:3, :3], T_rig_camera[:3, 3]
+    c = R.T @ (centre - p)
+    if c[2] <= radius + 0.05:  # straddles or is behind the camera: cast the whole image
+        return (0, 0, intr.width, intr.height) if c[2] > -radius else None
+    spread = radius / math.sqrt(c[2] ** 2 - radius**2)
+    u, v = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
+    # a sphere's image is an ellipse stretched off-axis: widen the box by the off-axis angle
+    stretch = 1.0 + math.hypot(c[0], c[1]) / c[2]
+    ru, rv = intr.fx * spread * stretch + 2, intr.fy * spread * stretch + 2
+    x0, x1 = max(0, int(u - ru)), min(intr.width, int(u + ru) + 1)
+    y0, y1 = max(0, int(v - rv)), min(intr.height, int(v + rv) + 1)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return x0, y0, x1, y1

@@ -1,0 +1,39 @@
+"""The Zenoh key scheme of the public contract (v1)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+DEFAULT_PREFIX = "capture"
+
+
+@dataclass(frozen=True)
+class Keys:
+    prefix: str
+    rig: str
+
+    def depth(self, camera: str, stage: str) -> str:
+        """stage: raw, denoised or truth."""
+        return f"{self.prefix}/{self.rig}/{camera}/depth/{stage}"
+
+    def ir(self, camera: str) -> str:
+        return f"{self.prefix}/{self.rig}/{camera}/ir"
+
+    def info(self, camera: str) -> str:
+        return f"{self.prefix}/{self.rig}/{camera}/info"
+
+    @property
+    def frameset(self) -> str:
+        return f"{self.prefix}/{self.rig}/frameset"
+
+    @property
+    def status(self) -> str:
+        return f"{self.prefix}/{self.rig}/status"
+
+    def control(self, name: str) -> str:
+        return f"{self.prefix}/{self.rig}/@control/{name}"
+
+    @property
+    def alive(self) -> str:
+        """Liveliness token of a running service."""
+        return f"{self.prefix}/{self.rig}/@alive"

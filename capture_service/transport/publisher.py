@@ -1,0 +1,172 @@
+"""Publishes a rig's streams under the contract's keys, in wire format v1."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from capture_service.frames import CameraInfo, Frame, FrameSet
+from capture_service.transport.keys import Keys
+from capture_service.transport.wire import encode_image
+
+log = logging.getLogger(__name__)
+
+
+def _json(obj: Any) -> bytes:
+    return json.dumps(obj, separators=(",", ":")).encode()
+
+
+class RigPublisher:
+    """Declares every publisher and queryable of one rig on a Zenoh session."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        cameras: list[CameraInfo],
+        congestion: str = "drop",
+        truth: bool = False,
+        status_provider: Callable[[], dict[str, Any]] | None = None,
+        config_provider: Callable[[], dict[str, Any]] | None = None,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.truth = truth
+        cc = (
+            zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
+        )
+        self._infos: dict[str, dict[str, Any]] = {
+            c.name: c.to_json(connected=False) for c in cameras
+        }
+        self._rig = keys.rig
+        self._depth: dict[str, zenoh.Publisher] = {}
+        self._ir: dict[str, zenoh.Publisher] = {}
+        self._truth: dict[str, zenoh.Publisher] = {}
+        self._info: dict[str, zenoh.Publisher] = {}
+        self._declared: list[Any] = []
+        for cam in cameras:
+            self._depth[cam.name] = self._publisher(keys.depth(cam.name, "raw"), cc)
+            self._ir[cam.name] = self._publisher(keys.ir(cam.name), cc)
+            if truth:
+                self._truth[cam.name] = self._publisher(keys.depth(cam.name, "truth"), cc)
+            self._info[cam.name] = self._publisher(
+                keys.info(cam.name), zenoh.CongestionControl.BLOCK
+            )
+            self._declared.append(
+                session.declare_queryable(keys.info(cam.name), self._answer_info(cam.name))
+            )
+        self._frameset = self._publisher(keys.frameset, cc)
+        self._status = self._publisher(keys.status, zenoh.CongestionControl.BLOCK)
+        if status_provider is not None:
+            self._declared.append(
+                session.declare_queryable(keys.control("status"), self._answer(status_provider))
+            )
+        if config_provider is not None:
+            self._declared.append(
+                session.declare_queryable(keys.control("config"), self._answer(config_provider))
+            )
+        self._declared.append(session.liveliness().declare_token(keys.alive))
+
+    def _publisher(self, key: str, cc: zenoh.CongestionControl) -> zenoh.Publisher:
+        pub = self.session.declare_publisher(key, congestion_control=cc)
+        self._declared.append(pub)
+        return pub
+
+    def _answer_info(self, camera: str) -> Callable[[zenoh.Query], None]:
+        def reply(query: zenoh.Query) -> None:
+            query.reply(self.keys.info(camera), _json(self._infos[camera]))
+
+        return reply
+
+    @staticmethod
+    def _answer(provider: Callable[[], dict[str, Any]]) -> Callable[[zenoh.Query], None]:
+        def reply(query: zenoh.Query) -> None:
+            try:
+                query.reply(query.key_expr, _json(provider()))
+            except Exception:  # a failing answer must not take a Zenoh thread down
+                log.exception("answering %s failed", query.key_expr)
+
+        return reply
+
+    # --- publishing ------------------------------------------------------------------------
+
+    def publish_info(self, info: CameraInfo, connected: bool) -> None:
+        self._infos[info.name] = info.to_json(connected=connected)
+        self._info[info.name].put(_json(self._infos[info.name]))
+
+    def set_connected(self, camera: str, connected: bool) -> None:
+        self._infos[camera]["connected"] = connected
+        self._info[camera].put(_json(self._infos[camera]))
+
+    def publish_frame(self, frame: Frame, set_id: int, t_sync_ns: int) -> int:
+        """Publish one camera's raw depth and IR (and truth). Returns t_pub_ns."""
+        base = {
+            "rig": self._rig,
+            "camera": frame.camera,
+            "serial": frame.serial,
+            "set": set_id,
+            "frame": frame.frame_number,
+            "t_device_ns": frame.t_device_ns,
+            "t_sync_ns": t_sync_ns,
+            "t_host_ns": frame.t_host_ns,
+        }
+        t_pub = time.time_ns()
+        depth_meta = dict(
+            base, stream="depth", stage="raw", depth_scale=frame.depth_scale, t_pub_ns=t_pub
+        )
+        payload, attachment = encode_image(frame.depth, depth_meta)
+        self._depth[frame.camera].put(payload, attachment=attachment)
+        payload, attachment = encode_image(
+            frame.ir, dict(base, stream="ir", stage="raw", t_pub_ns=time.time_ns())
+        )
+        self._ir[frame.camera].put(payload, attachment=attachment)
+        if self.truth and frame.truth is not None:
+            meta = dict(
+                base,
+                stream="depth",
+                stage="truth",
+                depth_scale=frame.depth_scale,
+                t_pub_ns=time.time_ns(),
+            )
+            payload, attachment = encode_image(frame.truth, meta)
+            self._truth[frame.camera].put(payload, attachment=attachment)
+        return t_pub
+
+    def publish_frameset(self, fs: FrameSet) -> None:
+        self._frameset.put(
+            _json(
+                {
+                    "v": 1,
+                    "rig": self._rig,
+                    "set": fs.set_id,
+                    "t_sync_ns": fs.t_sync_ns,
+                    "skew_ns": fs.skew_ns,
+                    "complete": fs.complete,
+                    "missing": fs.missing,
+                    "frames": {
+                        name: {
+                            "frame": f.frame_number,
+                            "t_device_ns": f.t_device_ns,
+                            "t_sync_ns": f.t_global_ns,
+                        }
+                        for name, f in fs.frames.items()
+                    },
+                }
+            )
+        )
+
+    def publish_status(self, status: dict[str, Any]) -> None:
+        self._status.put(_json(status))
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with the session
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()

@@ -1,0 +1,91 @@
+"""Opening Zenoh sessions with the service's secure defaults."""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+from capture_service.config import ZenohConfig
+from capture_service.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+_logging_ready = False
+
+
+def _init_zenoh_logging() -> None:
+    global _logging_ready
+    if not _logging_ready:
+        zenoh.init_log_from_env_or("error")
+        _logging_ready = True
+
+
+def build_config(
+    settings: ZenohConfig,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    config_file: Path | None = None,
+) -> zenoh.Config:
+    """A Zenoh config from the service settings; `listen`/`connect` override the endpoints.
+
+    With a Zenoh config file (here or in the settings) that file is used as is: it is the
+    operator's full control over Zenoh, only the endpoints given on the command line still apply.
+    """
+    path = config_file or settings.config_file
+    if path is not None:
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except Exception as exc:  # zenoh raises its own ZError for parse errors
+            if not Path(path).exists():
+                raise ConfigError(f"{path}: Zenoh config file not found") from None
+            raise ConfigError(f"{path}: invalid Zenoh config ({exc})") from None
+    else:
+        conf = zenoh.Config()
+        _insert(conf, "mode", settings.mode)
+        _insert(conf, "scouting/multicast/enabled", settings.multicast_scouting)
+        _insert(conf, "scouting/gossip/enabled", settings.multicast_scouting)
+        _insert(conf, "transport/shared_memory/enabled", settings.shared_memory)
+        _insert(conf, "listen/endpoints", list(settings.listen))
+        _insert(conf, "connect/endpoints", list(settings.connect))
+    if listen is not None:
+        _insert(conf, "listen/endpoints", list(listen))
+    if connect is not None:
+        _insert(conf, "connect/endpoints", list(connect))
+    return conf
+
+
+def client_settings(
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    mode: str = "peer",
+) -> ZenohConfig:
+    """Settings for a client tool: connect to the local service unless told otherwise."""
+    return ZenohConfig(
+        mode=mode,
+        listen=list(listen or []),
+        connect=list(connect) if connect else [DEFAULT_ENDPOINT],
+    )
+
+
+def _insert(conf: zenoh.Config, key: str, value: object) -> None:
+    try:
+        conf.insert_json5(key, json.dumps(value))
+    except Exception as exc:
+        raise ConfigError(f"zenoh setting {key} = {value!r} was refused: {exc}") from None
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    _init_zenoh_logging()
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        msg = str(exc)
+        hint = ""
+        if "Address already in use" in msg or "AddrInUse" in msg:
+            hint = "; another process already listens there (a running service?): pick another --listen port"
+        raise ConfigError(f"cannot open the Zenoh session: {msg}{hint}") from None
