@@ -150,11 +150,12 @@ class CaptureService:
         if self.session is not None and not self.session.is_closed():
             self.session.close()
         log.info(
-            "stopped: %d sets published (%d complete, %d partial), %d dropped",
+            "stopped: %d sets published (%d complete, %d partial), %d dropped; frames %s",
             self._sets_published,
             self.assembler.stats.complete,
             self.assembler.stats.partial,
             self._sets_dropped,
+            " ".join(f"{name}={m.published}" for name, m in self._metrics.items()),
         )
 
     def __enter__(self) -> CaptureService:

@@ -1,0 +1,26 @@
+# The built-in mock rig: four simulated D415s on the reference H-frame, hardware-synchronised
+# (cam0 is the master). `capture-service run` without --config runs exactly this.
+rig: mock
+zenoh:
+  mode: peer
+  listen: [tcp/127.0.0.1:7447]   # loopback only; add an interface address to serve other hosts
+  connect: []
+  multicast_scouting: false
+  shared_memory: true
+  prefix: capture
+  congestion_control: drop
+sync:
+  tolerance_ms: null   # half a frame period
+  deadline_ms: null    # 1.5 frame periods
+  queue_sets: 4
+cameras:
+  - {name: cam0, serial: MOCK00000000, backend: mock, width: 640, height: 360, fps: 30, sync_role: master, preset: high_accuracy}
+  - {name: cam1, serial: MOCK00000001, backend: mock, width: 640, height: 360, fps: 30, sync_role: slave, preset: high_accuracy}
+  - {name: cam2, serial: MOCK00000002, backend: mock, width: 640, height: 360, fps: 30, sync_role: slave, preset: high_accuracy}
+  - {name: cam3, serial: MOCK00000003, backend: mock, width: 640, height: 360, fps: 30, sync_role: slave, preset: high_accuracy}
+mock:
+  seed: 0
+  truth: false
+  calibration: null    # the built-in H-frame calibration
+stats_interval_s: 5
+status_interval_s: 1

@@ -1,0 +1,64 @@
+"""The command line: clear messages and exit codes for bad input, no tracebacks."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from conftest import endpoint, free_port
+
+
+def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "capture_service", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_unknown_config_key_exits_non_zero_with_one_message(tmp_path):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("rig: lab\ncameras:\n  - {name: cam0, serial: '1', colour: red}\n")
+    result = run_cli("run", "--config", str(cfg), "--duration", "1")
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines == [
+        f"capture-service: error: {cfg}:3: unknown key 'colour'; remove it or check its spelling (allowed in cameras.0: name, serial, backend, width, height, fps, sync_role, preset, mock)"
+    ]
+
+
+def test_missing_config_file(tmp_path):
+    result = run_cli("run", "--config", str(tmp_path / "absent.yaml"))
+    assert result.returncode == 2
+    assert "absent.yaml: config file not found" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_malformed_yaml(tmp_path):
+    cfg = tmp_path / "broken.yaml"
+    cfg.write_text("rig: [unclosed\n")
+    result = run_cli("run", "--config", str(cfg))
+    assert result.returncode == 2
+    assert f"{cfg}:2: invalid YAML" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    result = run_cli("--debug", "run", "--config", str(tmp_path / "absent.yaml"))
+    assert result.returncode != 0
+    assert "Traceback" in result.stderr
+
+
+def test_devices_says_plainly_there_are_none():
+    result = run_cli("devices")
+    assert result.returncode == 0
+    assert "no cameras" in result.stdout
+
+
+def test_status_without_a_service_says_so():
+    port = free_port()
+    result = run_cli("status", "--connect", endpoint(port), "--timeout", "0.5")
+    assert result.returncode == 1
+    assert f"no capture service answered on {endpoint(port)}" in result.stderr

@@ -1,0 +1,96 @@
+"""Config loading: valid files, and errors that name file, line and key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from capture_service.calibration import load_rig_calibration
+from capture_service.config import default_mock_config, load_config, parse_config
+from capture_service.errors import ConfigError
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+
+
+def test_deploy_mock_rig_is_the_built_in_default():
+    assert load_config(DEPLOY / "mock-rig.yaml") == default_mock_config()
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in DEPLOY.glob("*.yaml")))
+def test_every_example_config_loads(name):
+    config = load_config(DEPLOY / name)
+    assert config.cameras
+    calib = load_rig_calibration(config.mock.calibration)
+    for cam in config.cameras:
+        calib.camera(cam.name)
+
+
+def test_defaults_are_secure_and_follow_the_contract():
+    c = default_mock_config()
+    assert c.rig == "mock" and [cam.name for cam in c.cameras] == ["cam0", "cam1", "cam2", "cam3"]
+    assert c.zenoh.listen == ["tcp/127.0.0.1:7447"]
+    assert c.zenoh.mode == "peer" and c.zenoh.multicast_scouting is False
+    assert c.zenoh.prefix == "capture"
+    assert c.tolerance_ns() == 16_666_666  # half a period at 30 fps
+
+
+def test_unknown_key_names_file_line_and_key(tmp_path):
+    path = tmp_path / "rig.yaml"
+    path.write_text("rig: lab\ncameras:\n  - name: a\n    serial: '1'\n    fsp: 30\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert msg.startswith(f"{path}:5:")
+    assert "'fsp'" in msg and "fps" in msg  # names the key and lists the allowed ones
+
+
+def test_wrong_type_names_line_and_value():
+    with pytest.raises(ConfigError) as err:
+        parse_config("cameras:\n  - name: a\n    serial: x\n    fps: fast\n", "r.yaml")
+    assert str(err.value).startswith("r.yaml:4: cameras.0.fps")
+    assert "'fast'" in str(err.value)
+
+
+def test_missing_required_key_is_reported():
+    with pytest.raises(ConfigError, match=r"r.yaml:1: cameras: Field required"):
+        parse_config("rig: x\n", "r.yaml")
+
+
+def test_invalid_yaml_reports_the_line():
+    with pytest.raises(ConfigError, match=r"r.yaml:4: invalid YAML: .*flow sequence at line 3"):
+        parse_config("rig: a\ncameras:\n  - [name: x\n", "r.yaml")
+
+
+def test_missing_file_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_rig_level_rules_are_checked():
+    two_masters = (
+        "cameras:\n  - {name: a, serial: '1', sync_role: master}\n"
+        "  - {name: b, serial: '2', sync_role: master}\n"
+    )
+    with pytest.raises(ConfigError, match="more than one sync master"):
+        parse_config(two_masters)
+    with pytest.raises(ConfigError, match="share the serial"):
+        parse_config("cameras:\n  - {name: a, serial: '1'}\n  - {name: b, serial: '1'}\n")
+    with pytest.raises(ConfigError, match="none is master"):
+        parse_config("cameras:\n  - {name: a, serial: '1', sync_role: slave}\n")
+    with pytest.raises(ConfigError, match=r"cameras\.0\.name"):
+        parse_config("cameras:\n  - {name: 'a/b', serial: '1'}\n")  # not a key chunk
+
+
+def test_relative_paths_resolve_against_the_config_folder(tmp_path):
+    path = tmp_path / "rig.yaml"
+    path.write_text("cameras: [{name: cam0, serial: '1'}]\nmock: {calibration: calib/rig.yaml}\n")
+    assert load_config(path).mock.calibration == tmp_path / "calib" / "rig.yaml"
+
+
+def test_missing_calibration_camera_names_the_fix():
+    calib = load_rig_calibration()
+    with pytest.raises(
+        ConfigError, match=r"no calibration for camera 'cam9'.*cam0, cam1, cam2, cam3"
+    ):
+        calib.camera("cam9")
