@@ -148,8 +148,8 @@ class CaptureClient:
         settings = settings or client_settings(connect=connect, listen=listen, mode=mode)
         conf = build_config(
             settings,
-            listen=list(listen) if listen else None,
-            connect=list(connect) if connect else None,
+            listen=list(listen) if listen is not None else None,
+            connect=list(connect) if connect is not None else None,
             config_file=Path(zenoh_config) if zenoh_config else None,
         )
         self.prefix = prefix

@@ -42,6 +42,7 @@ class _CameraMetrics:
 class _Late:
     frame: Frame
     set_id: int
+    t_sync_ns: int
 
 
 class CaptureService:
@@ -78,7 +79,7 @@ class CaptureService:
             config.tolerance_ns(),
             config.deadline_ns(),
             on_set=self._enqueue,
-            on_late=lambda frame, set_id: self._enqueue(_Late(frame, set_id)),
+            on_late=lambda frame, set_id, t_sync: self._enqueue(_Late(frame, set_id, t_sync)),
         )
 
     # --- life cycle ------------------------------------------------------------------------
@@ -136,6 +137,8 @@ class CaptureService:
     def close(self) -> None:
         """Stop readers, publish what is pending, join every thread, close the session."""
         self._stop.set()
+        for reader in self.readers:
+            reader.request_stop()
         for reader in self.readers:
             reader.stop()
         self.assembler.flush()
@@ -217,7 +220,7 @@ class CaptureService:
         if pub is None:
             return
         if isinstance(item, _Late):
-            frames, set_id, t_sync = [item.frame], item.set_id, item.frame.t_global_ns
+            frames, set_id, t_sync = [item.frame], item.set_id, item.t_sync_ns
         else:
             frames, set_id, t_sync = list(item.frames.values()), item.set_id, item.t_sync_ns
         for frame in frames:

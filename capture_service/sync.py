@@ -45,6 +45,7 @@ class _Pending:
 class _Emitted:
     set_id: int
     t_ref_ns: int
+    t_sync_ns: int
     cameras: frozenset[str]
 
 
@@ -57,7 +58,7 @@ class SyncAssembler:
         tolerance_ns: int,
         deadline_ns: int,
         on_set: Callable[[FrameSet], None],
-        on_late: Callable[[Frame, int], None] | None = None,
+        on_late: Callable[[Frame, int, int], None] | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.cameras = list(cameras)
@@ -77,10 +78,10 @@ class SyncAssembler:
         """Add one frame (from any thread). May emit sets through the callbacks."""
         now = self._clock_ns()
         with self._lock:
-            ready, late_id = self._add(frame, now)
+            ready, late_set = self._add(frame, now)
             ready += self._expire(now)
-        if late_id is not None and self._on_late is not None:
-            self._on_late(frame, late_id)
+        if late_set is not None and self._on_late is not None:
+            self._on_late(frame, late_set.set_id, late_set.t_sync_ns)
         for fs in ready:
             self._on_set(fs)
 
@@ -101,7 +102,7 @@ class SyncAssembler:
 
     # --- internals (lock held) ---------------------------------------------------------------
 
-    def _add(self, frame: Frame, now: int) -> tuple[list[FrameSet], int | None]:
+    def _add(self, frame: Frame, now: int) -> tuple[list[FrameSet], _Emitted | None]:
         cam = frame.camera
         stats = self.stats.cameras.setdefault(cam, CameraSyncStats())
         stats.frames += 1
@@ -131,7 +132,7 @@ class SyncAssembler:
             for e in reversed(self._recent):
                 if abs(t - e.t_ref_ns) <= self.tolerance_ns and cam not in e.cameras:
                     stats.late += 1
-                    return [], e.set_id
+                    return [], e
             best = _Pending(t, now, {})
             self._pending.append(best)
         best.frames[cam] = frame
@@ -160,8 +161,7 @@ class SyncAssembler:
         else:
             self.stats.complete += 1
         times = sorted(f.t_global_ns for f in p.frames.values())
-        self._recent.append(_Emitted(set_id, p.t_ref_ns, frozenset(p.frames)))
+        t_sync = times[len(times) // 2]
+        self._recent.append(_Emitted(set_id, p.t_ref_ns, t_sync, frozenset(p.frames)))
         ordered = {c: p.frames[c] for c in self.cameras if c in p.frames}
-        return FrameSet(
-            set_id=set_id, t_sync_ns=times[len(times) // 2], frames=ordered, missing=missing
-        )
+        return FrameSet(set_id=set_id, t_sync_ns=t_sync, frames=ordered, missing=missing)

@@ -30,11 +30,13 @@ def frame(cam: str, n: int, t: int) -> Frame:
 
 
 @pytest.fixture
-def rig() -> tuple[SyncAssembler, list[FrameSet], list[tuple[Frame, int]], FakeClock]:
+def rig() -> tuple[SyncAssembler, list[FrameSet], list[tuple[Frame, int, int]], FakeClock]:
     sets: list[FrameSet] = []
-    late: list[tuple[Frame, int]] = []
+    late: list[tuple[Frame, int, int]] = []
     clock = FakeClock()
-    asm = SyncAssembler(CAMS, TOL, DEADLINE, sets.append, lambda f, i: late.append((f, i)), clock)
+    asm = SyncAssembler(
+        CAMS, TOL, DEADLINE, sets.append, lambda f, i, t: late.append((f, i, t)), clock
+    )
     return asm, sets, late, clock
 
 
@@ -173,9 +175,9 @@ def test_frame_after_its_set_left_is_late_and_handed_on(rig):
     (partial,) = [s for s in sets if not s.complete]
     assert partial.missing == ["cam3"]
     assert len(late) == 1
-    late_frame, set_id = late[0]
+    late_frame, set_id, t_sync = late[0]
     assert late_frame.camera == "cam3" and late_frame.frame_number == 4
-    assert set_id == partial.set_id
+    assert set_id == partial.set_id and t_sync == partial.t_sync_ns
     assert asm.stats.cameras["cam3"].late == 1
 
 

@@ -7,6 +7,7 @@ callback that must not block.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import threading
 from abc import ABC, abstractmethod
@@ -17,6 +18,8 @@ from typing import Literal
 from capture_service.frames import CameraInfo, Frame
 
 log = logging.getLogger(__name__)
+
+MAX_DRIFT = 500e-6
 
 CameraState = Literal["connecting", "streaming", "disconnected", "stopped"]
 
@@ -57,24 +60,37 @@ class CameraSource(ABC):
 class GlobalClock:
     """Maps a camera's hardware timestamps to the host clock, like librealsense's global time.
 
-    Transport latency is always positive, so the smallest (host - device) offset seen over a
-    recent window is the best estimate of the clocks' true offset; a short window tracks drift.
+    Transport latency is always positive, so the smallest (host - device) offsets seen are the
+    best estimates of the clocks' true offset. The two clocks also drift apart (tens of ppm), so
+    the estimate is the line through the smallest offset of the older and of the newer half of
+    a long window: robust to a second of delayed frames, and it follows the drift.
     """
 
-    def __init__(self, window: int = 30) -> None:
-        self._offsets: deque[int] = deque(maxlen=window)
+    def __init__(self, window: int = 300) -> None:
+        self._samples: deque[tuple[int, int]] = deque(maxlen=window)  # (t_device, host - device)
         self._last_device_ns: int | None = None
 
     def reset(self) -> None:
-        self._offsets.clear()
+        self._samples.clear()
         self._last_device_ns = None
 
     def to_host(self, t_device_ns: int, t_host_ns: int) -> int:
         if self._last_device_ns is not None and t_device_ns < self._last_device_ns:
             self.reset()  # the device clock restarted (device reset or reconnect)
         self._last_device_ns = t_device_ns
-        self._offsets.append(t_host_ns - t_device_ns)
-        return t_device_ns + min(self._offsets)
+        self._samples.append((t_device_ns, t_host_ns - t_device_ns))
+        n = len(self._samples)
+        if n < 20:
+            return t_device_ns + min(o for _, o in self._samples)
+        half = n // 2
+        old = min(itertools.islice(self._samples, 0, half), key=lambda s: s[1])
+        new = min(itertools.islice(self._samples, half, n), key=lambda s: s[1])
+        if new[0] == old[0]:
+            return t_device_ns + new[1]
+        # clocks drift by tens of ppm (NTP may slew the host by up to 500 ppm): a steeper slope
+        # is latency noise, not drift
+        slope = max(-MAX_DRIFT, min(MAX_DRIFT, (new[1] - old[1]) / (new[0] - old[0])))
+        return t_device_ns + round(new[1] + slope * (t_device_ns - new[0]))
 
 
 class CameraReader:
@@ -105,9 +121,13 @@ class CameraReader:
     def start(self) -> None:
         self._thread.start()
 
-    def stop(self, timeout_s: float = 5.0) -> None:
+    def request_stop(self) -> None:
+        """Ask the thread to stop without waiting (stop several readers at once)."""
         self._stop.set()
         self.source.interrupt()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self.request_stop()
         self._thread.join(timeout_s)
         if self._thread.is_alive():
             log.warning("%s: reader thread did not stop within %.1f s", self.source.name, timeout_s)

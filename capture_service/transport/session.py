@@ -68,7 +68,7 @@ def client_settings(
     return ZenohConfig(
         mode=mode,
         listen=list(listen or []),
-        connect=list(connect) if connect else [DEFAULT_ENDPOINT],
+        connect=list(connect) if connect is not None else [DEFAULT_ENDPOINT],
     )
 
 

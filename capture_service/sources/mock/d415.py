@@ -61,9 +61,10 @@ class D415DepthModel:
 
     def apply(
         self, depth: npt.NDArray[np.uint16], ir: npt.NDArray[np.uint8], rng: np.random.Generator
-    ) -> npt.NDArray[np.uint16]:
+    ) -> tuple[npt.NDArray[np.uint16], npt.NDArray[np.uint16]]:
         """Clean depth `(H, W)` (z16 mm, 0 = nothing) and clean IR `(H, W)` -> the sensor's z16
-        depth `(H, W)` in millimetres. Adds the imager's read noise to `ir` in place."""
+        depth `(H, W)` and the truth: the clean depth where the sensor could measure at all
+        (0 elsewhere), both millimetres. Adds the imager's read noise to `ir` in place."""
         p = self.preset
         h, w = self.height, self.width
         # matching confidence: local IR contrast (12x12 window), at half resolution
@@ -72,18 +73,20 @@ class D415DepthModel:
         mean_sq = cv2.blur(small * small, (6, 6))
         contrast = np.asarray(cv2.sqrt(cv2.max(mean_sq - mean * mean, 0.0)), dtype=np.float32)
         contrast += p.confidence_noise * self._upsampled_grid(rng, (w // 2, h // 2))
-        corr = self._upsampled_grid(rng, (w, h))
+        confident = (contrast > p.contrast_threshold).view(np.uint8)  # (H/2, W/2)
+        grid = rng.standard_normal((self._low[1], self._low[0]), dtype=np.float32)
         # per-pixel randomness: contiguous cuts at fresh offsets from a pool drawn once
         fine_pool, uniform_pool = _noise_pools()
         a, b = (int(v) for v in rng.integers(0, POOL_SIZE - 2 * self._frame, size=2))
         fine = fine_pool[a : a + 2 * self._frame].reshape(2, h, w)
         uniform = uniform_pool[b : b + self._frame].reshape(h, w)
         noisy = np.empty((h, w), np.uint16)
+        truth = np.empty((h, w), np.uint16)
         _sensor(
-            depth, ir, contrast, corr, fine, uniform, self.fb, p.subpixel,
-            p.contrast_threshold, p.edge_invalid, IR_NOISE_DN, noisy,
+            depth, ir, confident, grid, fine, uniform, self.fb, p.subpixel,
+            p.edge_invalid, IR_NOISE_DN, noisy, truth,
         )  # fmt: skip
-        return noisy
+        return noisy, truth
 
     def _upsampled_grid(self, rng: np.random.Generator, size: tuple[int, int]) -> F32:
         """Unit noise on a coarse grid, resized to `size` (w, h): matching windows make the
@@ -103,51 +106,65 @@ def _noise_pools() -> tuple[npt.NDArray[np.int8], npt.NDArray[np.uint8]]:
 @numba.njit(inline="always")
 def _metres(mm: np.uint16, far_cap: np.float32) -> np.float32:  # pragma: no cover - compiled
     """z16 millimetres to metres; "no surface" (0) becomes far away."""
-    return far_cap if mm == 0 else np.float32(mm) * np.float32(0.001)
+    z = np.float32(mm) * np.float32(0.001)
+    return far_cap if z == np.float32(0.0) else z
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
 def _sensor(
     depth_mm: npt.NDArray[np.uint16],
     ir: npt.NDArray[np.uint8],
-    contrast: F32,
-    corr: F32,
+    confident: npt.NDArray[np.uint8],
+    grid: F32,
     fine: npt.NDArray[np.int8],
     uniform: npt.NDArray[np.uint8],
     fb: float,
     subpixel: float,
-    contrast_threshold: float,
     edge_invalid: float,
     ir_noise: float,
     out: npt.NDArray[np.uint16],
+    truth: npt.NDArray[np.uint16],
 ) -> None:  # pragma: no cover - compiled
-    """The per-pixel D415 model, a few passes per row (see the module docstring).
+    """The per-pixel D415 model, three passes per row (see the module docstring).
 
-    `corr` `(H, W)` is correlated unit noise; `fine` `(2, H, W)` is per-pixel noise in 1/32
-    sigma steps (disparity, IR); `uniform` `(H, W)` is uniform bytes for the edge decision."""
+    `confident` `(H/2, W/2)` says where the IR has enough contrast to match; `grid` is coarse
+    unit noise, interpolated into correlated disparity noise; `fine` `(2, H, W)` is per-pixel
+    noise in 1/32 sigma steps (disparity, IR); `uniform` `(H, W)` is uniform bytes for the edge
+    decision. Everything is read once and little is written: on a small shared host the cost
+    is memory traffic more than arithmetic."""
     h, w = depth_mm.shape
-    ch, cw = contrast.shape
+    ch, cw = confident.shape
+    gh, gw = grid.shape
     f32 = np.float32
-    fb32, thr = f32(fb), f32(contrast_threshold)
+    fb32 = f32(fb)
     far_cap, z_min, z_max = f32(2.0 * MAX_Z_M), f32(MIN_Z_M), f32(MAX_Z_M)
-    steps, mm_fb = f32(SUBPIXEL_STEPS), f32(fb * 1000.0)
+    steps, inv_steps, mm_fb = f32(SUBPIXEL_STEPS), f32(1.0 / SUBPIXEL_STEPS), f32(fb * 1000.0)
     sub_corr, sub_fine = f32(0.6 * subpixel), f32(0.8 * subpixel / 32.0)
     sigma_ir = f32(ir_noise / 32.0)
-    invalid_byte = int(edge_invalid * 256.0)
+    invalid_byte = f32(int(edge_invalid * 256.0))
+    inv_fly_range = f32(1.0) / max(f32(1.0), f32(256.0) - invalid_byte)
+    z_row = np.empty(w, np.float32)
     disp = np.empty(w, np.float32)
     valid = np.empty(w, np.bool_)
     col_min = np.empty(w + 2, np.float32)
     col_max = np.empty(w + 2, np.float32)
+    corr = np.empty(w, np.float32)
+    gx_scale = f32((gw - 1) / max(1, w - 1))
+    gy_scale = f32((gh - 1) / max(1, h - 1))
     for y in range(h):
         up, down = max(0, y - 1), min(h - 1, y + 1)
+        cy = min(y >> 1, ch - 1)
         for x in range(w):
             z = _metres(depth_mm[y, x], far_cap)
             zu = _metres(depth_mm[up, x], far_cap)
             zd = _metres(depth_mm[down, x], far_cap)
+            z_row[x] = z
+            in_range = (z > z_min) & (z < z_max)
+            truth[y, x] = depth_mm[y, x] if in_range else np.uint16(0)
             col_min[x + 1] = min(z, min(zu, zd))
             col_max[x + 1] = max(z, max(zu, zd))
             disp[x] = fb32 / z
-            valid[x] = (z > z_min) & (z < z_max)
+            valid[x] = in_range & (confident[cy, min(x >> 1, cw - 1)] != 0)
             val = f32(ir[y, x]) + sigma_ir * f32(fine[1, y, x]) + f32(0.5)
             ir[y, x] = np.uint8(min(f32(255.0), max(f32(0.0), val)))
         col_min[0], col_max[0] = col_min[1], col_max[1]
@@ -160,24 +177,31 @@ def _sensor(
             u = f32(x) - disp[x]
             valid[x] = valid[x] & (run_min >= u - f32(0.5))
             run_min = min(run_min, u)
-        cy = min(y // 2, ch - 1)
+        # correlated disparity noise along this row, bilinear from the coarse grid
+        gy = f32(y) * gy_scale
+        gy0 = min(int(gy), gh - 2)
+        fy = gy - f32(gy0)
         for x in range(w):
-            if not (valid[x] and contrast[cy, min(x // 2, cw - 1)] > thr):
-                out[y, x] = 0
-                continue
-            z = _metres(depth_mm[y, x], far_cap)
+            gx = f32(x) * gx_scale
+            gx0 = min(int(gx), gw - 2)
+            fx = gx - f32(gx0)
+            top = grid[gy0, gx0] * (1 - fx) + grid[gy0, gx0 + 1] * fx
+            bottom = grid[gy0 + 1, gx0] * (1 - fx) + grid[gy0 + 1, gx0 + 1] * fx
+            corr[x] = top * (1 - fy) + bottom * fy
+        for x in range(w):
+            z = z_row[x]
             near = min(col_min[x], min(col_min[x + 1], col_min[x + 2]))
             far = max(col_max[x], max(col_max[x + 1], col_max[x + 2]))
-            d = disp[x]
             # depth edges (the 3x3 neighbourhood spans more than 4 % of the depth) either vanish
             # or fly: land between the nearest and farthest surface around them
-            if far - near > f32(0.04) * z:
-                roll = int(uniform[y, x])
-                if roll < invalid_byte:
-                    out[y, x] = 0
-                    continue
-                share = f32(roll - invalid_byte) / f32(max(1, 256 - invalid_byte))
-                d = fb32 / (near + (far - near) * share)
-            d += sub_corr * corr[y, x] + sub_fine * f32(fine[0, y, x])
-            d = np.floor(d * steps + f32(0.5)) / steps  # sub-pixel quantisation
-            out[y, x] = np.uint16(min(f32(65535.0), mm_fb / d + f32(0.5))) if d > 0 else 0
+            edge = far - near > f32(0.04) * z
+            roll = f32(uniform[y, x])
+            flying = edge & (roll >= invalid_byte)
+            share = (roll - invalid_byte) * inv_fly_range
+            d_fly = fb32 / (near + (far - near) * share)
+            d = d_fly if flying else disp[x]
+            d += sub_corr * corr[x] + sub_fine * f32(fine[0, y, x])
+            d = np.floor(d * steps + f32(0.5)) * inv_steps  # sub-pixel quantisation
+            ok = valid[x] & (flying | ~edge) & (d > f32(0.0))
+            mm = min(f32(65535.0), mm_fb / max(d, f32(1e-3)) + f32(0.5))
+            out[y, x] = np.uint16(mm) if ok else np.uint16(0)

@@ -12,6 +12,7 @@ frame's pixels, timing jitter and faults are reproducible from the seed alone.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ from capture_service.calibration import CameraCalibration, load_rig_calibration
 from capture_service.config import CameraConfig, ServiceConfig
 from capture_service.frames import CameraInfo, Frame
 from capture_service.sources.base import CameraSource, DeviceLost, DeviceUnavailable, GlobalClock
-from capture_service.sources.mock.d415 import MAX_Z_M, MIN_Z_M, D415DepthModel
+from capture_service.sources.mock.d415 import D415DepthModel
 from capture_service.sources.mock.render import CameraRenderer
 from capture_service.sources.mock.scene import Scene
 
@@ -35,6 +36,7 @@ USB_BASE_NS = 900_000  # fastest USB transfer + driver hand-over
 USB_JITTER_NS = 400_000  # mean of the exponential extra delay
 TRIGGER_JITTER_NS = 15_000  # a slave's response to the sync pulse (one sigma)
 DEPTH_SCALE = 0.001
+RENDER_WORKERS = 2
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,7 @@ class MockRig:
         self.scene = Scene(self.seed)
         self.period_ns = 1e9 / config.fps
         self._render_cond = threading.Condition()
-        self._render_thread: threading.Thread | None = None
+        self._render_threads: list[threading.Thread] = []
         self._render_stop = False
         self._users = 0
         self.start_ns = time.monotonic_ns() + START_LEAD_NS  # trigger 0 (reset once prepared)
@@ -79,41 +81,51 @@ class MockRig:
         self.wall_minus_mono_ns = time.time_ns() - time.monotonic_ns()
 
     # --- rendering --------------------------------------------------------------------------
-    # One thread renders every camera's frames, ahead of their triggers and back to back. On a
-    # small machine this costs far less CPU than four threads each waking to render: a core
-    # that wakes from idle runs the first milliseconds of work at a fraction of its speed.
+    # Render workers (one per core, at most two) produce the cameras' frames ahead of their
+    # triggers, each for a fixed share of the cameras, back to back. On a small machine this
+    # costs far less CPU than one thread per camera waking to render: a core that wakes from
+    # idle runs its first milliseconds of work at a fraction of its speed.
 
     def acquire(self) -> None:
         with self._render_cond:
             self._users += 1
-            if self._render_thread is None:
+            if not self._render_threads:
                 self._render_stop = False
-                self._render_thread = threading.Thread(
-                    target=self._render_loop, name="mock-render", daemon=True
-                )
-                self._render_thread.start()
+                workers = max(1, min(RENDER_WORKERS, os.cpu_count() or 1, len(self.cameras)))
+                self._render_threads = [
+                    threading.Thread(
+                        target=self._render_loop,
+                        args=(self.cameras[i::workers],),
+                        name=f"mock-render-{i}",
+                        daemon=True,
+                    )
+                    for i in range(workers)
+                ]
+                for thread in self._render_threads:
+                    thread.start()
 
     def release(self) -> None:
         with self._render_cond:
             self._users -= 1
-            if self._users > 0 or self._render_thread is None:
+            if self._users > 0 or not self._render_threads:
                 return
-            thread, self._render_thread = self._render_thread, None
+            threads, self._render_threads = self._render_threads, []
             self._render_stop = True
             self._render_cond.notify_all()
-        thread.join(5.0)
+        for thread in threads:
+            thread.join(5.0)
 
     def wake_renderer(self) -> None:
         with self._render_cond:
             self._render_cond.notify_all()
 
-    def _render_loop(self) -> None:
+    def _render_loop(self, cameras: list[MockCamera]) -> None:
         lookahead = int(self.period_ns)
         while True:
             with self._render_cond:
                 if self._render_stop:
                     return
-                todo = [c for c in self.cameras if c.wants_render()]
+                todo = [c for c in cameras if c.wants_render()]
                 due = min((c.next_render_time_ns() for c in todo), default=None)
                 now = time.monotonic_ns()
                 if due is None or due - now > lookahead:
@@ -222,11 +234,7 @@ class MockCamera(CameraSource):
         jitter = rng.normal(0, TRIGGER_JITTER_NS) if self.config.sync_role == "slave" else 0.0
         t_capture = self.trigger_time_ns(j) + int(jitter)
         clean, ir = renderer.render(self.rig.scene_time_s(self.trigger_time_ns(j)))
-        depth = model.apply(clean, ir, rng)
-        # the truth is the clean depth wherever the sensor could measure at all
-        truth = np.where((clean >= MIN_Z_M * 1000) & (clean <= MAX_Z_M * 1000), clean, 0).astype(
-            np.uint16
-        )
+        depth, truth = model.apply(clean, ir, rng)
         faults = self.config.mock
         dropped = bool(rng.random() < faults.drop_probability)
         late = int(faults.late_ms * 1e6) if rng.random() < faults.late_probability else 0
@@ -314,9 +322,13 @@ class MockCamera(CameraSource):
                 continue
             rng = np.random.default_rng([self.rig.seed, self.index, j, 0x05B])
             latency = USB_BASE_NS + int(rng.exponential(USB_JITTER_NS)) + shot.late_ns
-            if not self._sleep_until(shot.t_capture_ns + READOUT_NS + latency):
+            arrival = shot.t_capture_ns + READOUT_NS + latency
+            if not self._sleep_until(arrival):
                 raise DeviceLost("interrupted")
-            t_host = time.time_ns()
+            # the simulated USB arrival time: when the simulator itself runs late (a busy host),
+            # that lag shows in the service's latency figures but does not disturb the device's
+            # clock mapping, just as it would not on real hardware
+            t_host = self.rig.wall_ns(arrival)
             t_device = self._device_time_ns(shot.t_capture_ns)
             return Frame(
                 camera=self.name,

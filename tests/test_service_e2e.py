@@ -1,0 +1,156 @@
+"""The daemon and a subscriber in two processes on loopback Zenoh."""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+import zlib
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import endpoint, free_port, wait_until
+
+from capture_service.client import CaptureClient, ImageMessage, JsonMessage
+from capture_service.config import default_mock_config
+from capture_service.sources.mock.rig import MockRig
+
+pytestmark = pytest.mark.slow
+
+ATTACHMENT_KEYS = {
+    "v", "rig", "camera", "serial", "stream", "stage", "format", "width", "height", "set",
+    "frame", "t_device_ns", "t_sync_ns", "t_pub_ns",
+}  # fmt: skip
+
+
+class Collector:
+    """Drains a stream on a thread; keeps metadata of everything, pixels of a sample."""
+
+    def __init__(self, client: CaptureClient, key: str, keep_every: int = 20) -> None:
+        self.stream = client.subscribe(key, buffer=512)
+        self.images: list[tuple[str, dict[str, Any], int]] = []  # key, meta, crc32
+        self.kept: dict[tuple[str, int], np.ndarray] = {}
+        self.json: list[JsonMessage] = []
+        self.keep_every = keep_every
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.stream.get(timeout=0.1)
+            if isinstance(msg, ImageMessage):
+                self.images.append((msg.key, msg.meta, zlib.crc32(msg.image.tobytes())))
+                if msg.meta["frame"] % self.keep_every == 0:
+                    self.kept[(msg.key, msg.meta["frame"])] = msg.image.copy()
+            elif isinstance(msg, JsonMessage):
+                self.json.append(msg)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+def published_counts(output: str) -> dict[str, int]:
+    match = re.search(r"frames ((?:cam\d=\d+ ?)+)", output)
+    assert match, output[-2000:]
+    return {k: int(v) for k, v in (item.split("=") for item in match.group(1).split())}
+
+
+def test_subscriber_receives_every_raw_frame_intact(service_process):
+    client_port, service_port = free_port(), free_port()
+    with CaptureClient(listen=[endpoint(client_port)], connect=[]) as client:
+        collector = Collector(client, "capture/mock/**")
+        service = service_process(
+            "run", "--duration", "10",
+            "--listen", endpoint(service_port), "--connect", endpoint(client_port),
+        )  # fmt: skip
+        # while it runs: camera info answers as a queryable
+        assert wait_until(lambda: client.camera_info("mock", "cam2") is not None, 30)
+        info = client.camera_info("mock", "cam2")
+        assert service.wait(60) == 0, service.output[-3000:]
+        time.sleep(0.5)
+        collector.stop()
+
+    assert info is not None
+    assert info["serial"] == "MOCK00000002" and info["backend"] == "mock"
+    assert info["width"] == 640 and info["height"] == 360 and info["depth_scale"] == 0.001
+    assert info["sync_role"] == "slave" and len(info["extrinsics"]["T_rig_camera"]) == 16
+    assert set(info["intrinsics"]) >= {"fx", "fy", "cx", "cy", "model", "coeffs"}
+
+    published = published_counts(service.output)
+    depth = [(k, m, c) for k, m, c in collector.images if k.endswith("/depth/raw")]
+    by_cam: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for key, meta, _ in depth:
+        assert key == f"capture/mock/{meta['camera']}/depth/raw"
+        by_cam[meta["camera"]].append(meta)
+    assert sorted(by_cam) == ["cam0", "cam1", "cam2", "cam3"]
+    for cam, metas in by_cam.items():
+        assert published[cam] >= 240  # ~10 s at 30 fps, less start-up
+        frames = {m["frame"] for m in metas}
+        assert len(frames) == len(metas)  # no duplicates
+        assert len(frames) >= 0.99 * published[cam], (cam, len(frames), published[cam])
+
+    # attachments follow the contract
+    for _, meta, _ in depth:
+        assert set(meta) >= ATTACHMENT_KEYS
+        assert meta["v"] == 1 and meta["rig"] == "mock" and meta["stream"] == "depth"
+        assert meta["stage"] == "raw" and meta["format"] == "z16" and meta["depth_scale"] == 0.001
+        assert (meta["width"], meta["height"]) == (640, 360)
+        assert meta["serial"] == f"MOCK0000000{meta['camera'][-1]}"
+        assert meta["t_pub_ns"] >= meta["t_host_ns"]
+    # the frames of one set share its id and rig-aligned time; a synced rig puts frame k of
+    # every camera into one set
+    sets: dict[int, list[dict[str, Any]]] = defaultdict(list)
+    for _, meta, _ in depth:
+        sets[meta["set"]].append(meta)
+    for metas in sets.values():
+        assert len({m["t_sync_ns"] for m in metas}) == 1
+        assert len({m["frame"] for m in metas}) == 1
+    ir = {(m["camera"], m["frame"]): m for k, m, _ in collector.images if k.endswith("/ir")}
+    for _, meta, _ in depth[:200]:
+        twin = ir[(meta["camera"], meta["frame"])]
+        assert twin["format"] == "y8" and twin["set"] == meta["set"]
+
+    # pixels are byte-equal to what the mock rig renders for that frame (same seed)
+    rig = MockRig(default_mock_config())
+    checked = 0
+    for (key, frame), image in sorted(collector.kept.items())[:24]:
+        cam = rig.cameras[int(key.split("/")[2][-1])]
+        shot = cam.capture(frame)
+        expected = shot.depth if key.endswith("/depth/raw") else shot.ir
+        assert image.tobytes() == expected.tobytes(), (key, frame)
+        checked += 1
+    assert checked == 24
+
+    # framesets: complete and tightly synchronised; status: every camera at 30 fps
+    framesets = [m.data for m in collector.json if m.key == "capture/mock/frameset"]
+    assert len(framesets) >= 0.99 * min(published.values())
+    partial = [(fs["set"], fs["missing"]) for fs in framesets if not fs["complete"]]
+    assert len(partial) <= 2 + 0.01 * len(framesets), partial
+    skews = sorted(fs["skew_ns"] for fs in framesets)
+    assert skews[len(skews) // 2] < 1_000_000  # median under 1 ms
+    statuses = [m.data for m in collector.json if m.key == "capture/mock/status"]
+    assert len(statuses) >= 6
+    first, last = statuses[1], statuses[-2]
+    for cam in ("cam0", "cam1", "cam2", "cam3"):
+        assert last["cameras"][cam]["connected"] is True and last["cameras"][cam]["fps"] > 0
+        assert last["cameras"][cam]["published"] > first["cameras"][cam]["published"]
+        assert last["cameras"][cam]["latency_ms"]["p50"] is not None
+
+
+def test_status_command_reports_a_running_service(service_process):
+    port = free_port()
+    service = service_process("run", "--duration", "20", "--listen", endpoint(port))
+    from capture_service.cli import main
+
+    with CaptureClient(connect=[endpoint(port)]) as client:
+        assert wait_until(lambda: bool(client.status("mock", timeout=0.5)), 30)
+        (status,) = client.status("mock")
+    assert status["rig"] == "mock" and set(status["cameras"]) == {"cam0", "cam1", "cam2", "cam3"}
+    assert main(["status", "--connect", endpoint(port)]) == 0
+    service.stop()
+    assert service.proc.returncode == 0
+    assert "shutting down" in service.output
