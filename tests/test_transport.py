@@ -1,0 +1,172 @@
+"""Wire format v1 and the client library against a real publisher, two sessions on loopback."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import endpoint, free_port, wait_until
+
+from capture_service.client import CaptureClient, ImageMessage, JsonMessage
+from capture_service.config import ZenohConfig
+from capture_service.frames import CameraInfo, Frame, FrameSet, Intrinsics
+from capture_service.transport.keys import Keys
+from capture_service.transport.publisher import RigPublisher
+from capture_service.transport.session import build_config, open_session
+from capture_service.transport.wire import (
+    WireFormatError,
+    decode_attachment,
+    decode_image,
+    encode_image,
+)
+
+INTR = Intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
+
+
+def camera_info(name: str) -> CameraInfo:
+    return CameraInfo(
+        name, f"SN-{name}", 64, 48, 30, 0.001, INTR, np.eye(4), "master", "1.0", "mock"
+    )
+
+
+def make_frame(name: str, n: int, rng: np.random.Generator) -> Frame:
+    depth = rng.integers(0, 5000, (48, 64), dtype=np.uint16)
+    ir = rng.integers(0, 255, (48, 64), dtype=np.uint8)
+    t = time.time_ns()
+    return Frame(name, f"SN-{name}", depth, ir, 0.001, n, 1000 + n, t, t, INTR)
+
+
+def test_wire_roundtrip_keeps_pixels_and_metadata():
+    rng = np.random.default_rng(0)
+    for image in (
+        rng.integers(0, 65535, (3, 5), dtype=np.uint16),
+        rng.integers(0, 255, (3, 5), dtype=np.uint8),
+        rng.integers(0, 255, (3, 5, 3), dtype=np.uint8),
+    ):
+        meta = {"rig": "r", "camera": "c", "stream": "depth", "stage": "raw", "set": 1, "frame": 2}
+        payload, attachment = encode_image(image, meta)
+        assert len(payload) == image.nbytes  # pixels only, no header, no padding
+        decoded_meta = decode_attachment(attachment)
+        assert decoded_meta["v"] == 1 and decoded_meta["width"] == 5 and decoded_meta["height"] == 3
+        assert np.array_equal(decode_image(payload, decoded_meta), image)
+    # z16 is little-endian on the wire whatever the host
+    payload, _ = encode_image(np.array([[0x0102]], np.uint16), meta)
+    assert payload == b"\x02\x01"
+
+
+def test_wire_rejects_malformed_messages():
+    meta = decode_attachment(encode_image(np.zeros((2, 2), np.uint16), {
+        "rig": "r", "camera": "c", "stream": "depth", "stage": "raw", "set": 0, "frame": 0})[1])  # fmt: skip
+    with pytest.raises(WireFormatError, match="needs 8"):
+        decode_image(b"\x00" * 7, meta)
+    with pytest.raises(WireFormatError, match="not JSON"):
+        decode_attachment(b"\xff")
+    with pytest.raises(WireFormatError, match="lacks"):
+        decode_attachment(json.dumps({"v": 1}).encode())
+    with pytest.raises(WireFormatError, match="v2"):
+        decode_attachment(json.dumps(dict(meta, v=2)).encode())
+    with pytest.raises(WireFormatError, match="no wire format"):
+        encode_image(np.zeros((2, 2), np.float32), {})
+
+
+@pytest.fixture
+def rig_session():
+    port = free_port()
+    settings = ZenohConfig(listen=[endpoint(port)])
+    session = open_session(build_config(settings))
+    infos = [camera_info("a"), camera_info("b")]
+    pub = RigPublisher(
+        session, Keys("capture", "test"), infos, truth=False,
+        status_provider=lambda: {"ok": True}, config_provider=lambda: {"rig": "test"},
+    )  # fmt: skip
+    yield pub, port
+    pub.close()
+    session.close()
+
+
+def test_client_receives_published_frames_with_metadata(rig_session):
+    pub, port = rig_session
+    rng = np.random.default_rng(1)
+    with CaptureClient(connect=[endpoint(port)]) as client:
+        stream = client.subscribe("capture/test/*/depth/raw", buffer=64)
+        sets = client.subscribe("capture/test/frameset")
+        frames = [make_frame("a", 7, rng), make_frame("b", 9, rng)]
+        fs = FrameSet(3, 123, {f.camera: f for f in frames})
+        assert wait_until(lambda: pub_and_check(pub, fs, stream), 10)
+        got = {}
+        while (msg := stream.get(timeout=1.0)) is not None and len(got) < 2:
+            assert isinstance(msg, ImageMessage)
+            got[msg.meta["camera"]] = msg
+        assert np.array_equal(got["a"].image, frames[0].depth)
+        assert np.array_equal(got["b"].image, frames[1].depth)
+        assert got["a"].meta["set"] == 3 and got["a"].meta["t_sync_ns"] == 123
+        assert got["b"].meta["frame"] == 9 and got["b"].meta["serial"] == "SN-b"
+        assert got["a"].depth_m.dtype == np.float32
+        assert np.allclose(got["a"].depth_m, frames[0].depth * 0.001)
+        fs_msg = sets.get(timeout=2.0)
+        assert isinstance(fs_msg, JsonMessage) and fs_msg.data["set"] == 3
+        assert fs_msg.data["frames"]["b"]["frame"] == 9
+        # queryables: camera info and control
+        info = client.camera_info("test", "b")
+        assert info is not None and info["serial"] == "SN-b" and info["connected"] is False
+        pub.publish_info(camera_info("b"), connected=True)
+        assert client.camera_info("test", "b")["connected"] is True
+        assert client.status("test") == [{"ok": True}]
+        assert client.query("capture/test/@control/config") == [{"rig": "test"}]
+
+
+def pub_and_check(pub: RigPublisher, fs: FrameSet, stream) -> bool:
+    """Publish until the subscription is matched (Zenoh routes are set up asynchronously)."""
+    for frame in fs.frames.values():
+        pub.publish_frame(frame, fs.set_id, fs.t_sync_ns)
+    pub.publish_frameset(fs)
+    time.sleep(0.1)
+    if stream.received >= 2:
+        return True
+    return False
+
+
+def test_slow_consumer_drops_oldest_and_never_blocks_the_publisher(rig_session):
+    pub, port = rig_session
+    rng = np.random.default_rng(2)
+    with CaptureClient(connect=[endpoint(port)]) as client:
+        stream = client.subscribe("capture/test/a/depth/raw", buffer=4)
+        probe = make_frame("a", 0, rng)
+        assert wait_until(lambda: (pub.publish_frame(probe, 0, 0), stream.received > 0)[1], 10)
+        frames = [make_frame("a", n, rng) for n in range(1, 101)]
+        t0 = time.perf_counter()
+        for f in frames:
+            pub.publish_frame(f, f.frame_number, 0)
+        publish_s = time.perf_counter() - t0
+        assert wait_until(lambda: stream.received >= 101, 10)
+        assert stream.dropped >= 96  # only the 4 newest are kept
+        kept = []
+        while (msg := stream.get(timeout=0.2)) is not None:
+            kept.append(msg.meta["frame"])
+        assert kept == [97, 98, 99, 100]
+        assert publish_s < 5.0  # nothing waited for the consumer
+
+
+def test_client_rejects_a_corrupt_image_message(rig_session):
+    pub, port = rig_session
+    with CaptureClient(connect=[endpoint(port)]) as client:
+        stream = client.subscribe("capture/test/x/depth/raw")
+        bad = json.dumps({"v": 1, "rig": "test", "camera": "x", "stream": "depth",
+                          "stage": "raw", "format": "z16", "width": 4, "height": 4,
+                          "set": 0, "frame": 0}).encode()  # fmt: skip
+        put = lambda: pub.session.put("capture/test/x/depth/raw", b"\x00" * 5, attachment=bad)  # noqa: E731
+        assert wait_until(lambda: (put(), stream.received)[1], 10)
+        with pytest.raises(WireFormatError, match="needs 32"):
+            stream.get(timeout=1)
+        assert stream.invalid == 1
+
+
+def test_default_session_config_is_loopback_without_scouting():
+    conf = build_config(ZenohConfig())
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert isinstance(conf, zenoh.Config)
