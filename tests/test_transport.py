@@ -124,9 +124,7 @@ def pub_and_check(pub: RigPublisher, fs: FrameSet, stream) -> bool:
         pub.publish_frame(frame, fs.set_id, fs.t_sync_ns)
     pub.publish_frameset(fs)
     time.sleep(0.1)
-    if stream.received >= 2:
-        return True
-    return False
+    return bool(stream.received >= 2)
 
 
 def test_slow_consumer_drops_oldest_and_never_blocks_the_publisher(rig_session):
