@@ -154,3 +154,26 @@ def test_status_command_reports_a_running_service(service_process):
     service.stop()
     assert service.proc.returncode == 0
     assert "shutting down" in service.output
+
+
+def test_listen_command_prints_rates_of_a_running_service(service_process):
+    import subprocess
+    import sys
+
+    port = free_port()
+    service = service_process("run", "--duration", "30", "--listen", endpoint(port))
+    with CaptureClient(connect=[endpoint(port)]) as client:
+        assert wait_until(lambda: bool(client.status("mock", timeout=0.5)), 30)
+    result = subprocess.run(
+        [sys.executable, "-m", "capture_service", "listen", "--connect", endpoint(port),
+         "--key", "capture/mock/cam1/**", "--duration", "4"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    service.stop()
+    assert result.returncode == 0, result.stderr
+    lines = [line for line in result.stdout.splitlines() if line.startswith("capture/mock/cam1/depth/raw")]
+    assert len(lines) >= 2
+    rates = [float(line.split()[1]) for line in lines[1:]]
+    assert all(r > 10 for r in rates)  # frames flow; exact rates belong to benchmarks
+    assert "latency p50" in lines[-1]
+    assert not any(line.startswith("capture/mock/cam0") for line in result.stdout.splitlines())

@@ -1,0 +1,225 @@
+"""Transport benchmark: the service's publisher and client library against bare Zenoh puts.
+
+Two processes on loopback: a child publishes 4 cameras (depth z16 + IR y8) at 30 Hz, the
+parent subscribes. Each size runs twice in the same session of the benchmark: once through
+`RigPublisher` + `CaptureClient` (wire format v1, JSON attachments, the client's ring
+buffer and decoding to numpy), once as bare `session.put` of the same bytes with an 8-byte
+timestamp attachment and a bare callback subscriber. Latency is publish to hand-over to the
+consumer, from the sender's `time.time_ns()` (one host, one clock).
+
+    python benchmarks/transport.py --seconds 10 --out benchmarks/results/transport.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from capture_service.client import CaptureClient, ImageMessage  # noqa: E402
+from capture_service.config import ZenohConfig  # noqa: E402
+from capture_service.frames import CameraInfo, Frame, Intrinsics  # noqa: E402
+from capture_service.transport.keys import Keys  # noqa: E402
+from capture_service.transport.publisher import RigPublisher  # noqa: E402
+from capture_service.transport.session import build_config, open_session  # noqa: E402
+
+CAMERAS = ["cam0", "cam1", "cam2", "cam3"]
+FPS = 30
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# --- publisher (child process) ----------------------------------------------------------------
+
+
+def publish(mode: str, connect: str, width: int, height: int, seconds: float, congestion: str) -> None:
+    session = open_session(build_config(ZenohConfig(listen=[], connect=[connect])))
+    rng = np.random.default_rng(0)
+    depth = {c: rng.integers(0, 8000, (height, width), dtype=np.uint16) for c in CAMERAS}
+    ir = {c: rng.integers(0, 255, (height, width), dtype=np.uint8) for c in CAMERAS}
+    intr = Intrinsics(width, height, 500.0, 500.0, width / 2, height / 2)
+    time.sleep(1.5)  # let the subscription reach us
+    n_frames = int(seconds * FPS)
+    if mode == "service":
+        infos = [CameraInfo(c, c, width, height, FPS, 0.001, intr, np.eye(4), "none", "-", "mock") for c in CAMERAS]
+        pub = RigPublisher(session, Keys("bench", "rig"), infos, congestion=congestion)
+        t0 = time.monotonic()
+        for k in range(n_frames):
+            _sleep_until(t0 + k / FPS)
+            for c in CAMERAS:
+                t = time.time_ns()
+                frame = Frame(c, c, depth[c], ir[c], 0.001, k, t, t, t, intr)
+                pub.publish_frame(frame, k, t)
+        pub.close()
+    else:
+        import zenoh
+
+        cc = zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
+        pubs = {
+            (c, s): session.declare_publisher(f"bench/rig/{c}/{s}", congestion_control=cc)
+            for c in CAMERAS
+            for s in ("depth/raw", "ir")
+        }
+        t0 = time.monotonic()
+        for k in range(n_frames):
+            _sleep_until(t0 + k / FPS)
+            for c in CAMERAS:
+                # the same copy of the pixels the service's publisher makes
+                pubs[(c, "depth/raw")].put(depth[c].tobytes(), attachment=struct.pack("<qq", time.time_ns(), k))
+                pubs[(c, "ir")].put(ir[c].tobytes(), attachment=struct.pack("<qq", time.time_ns(), k))
+        for p in pubs.values():
+            p.undeclare()
+    time.sleep(1.0)
+    session.close()
+
+
+def _sleep_until(t: float) -> None:
+    delay = t - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+
+
+# --- subscriber (this process) ----------------------------------------------------------------
+
+
+def run_case(mode: str, width: int, height: int, seconds: float, congestion: str) -> dict:
+    port = free_port()
+    listen = f"tcp/127.0.0.1:{port}"
+    latencies: list[float] = []
+    nbytes = 0
+    received = 0
+    lock = threading.Lock()
+    if mode == "service":
+        client = CaptureClient(listen=[listen], connect=[], prefix="bench")
+        stream = client.subscribe("bench/rig/**", buffer=64)
+        stop = threading.Event()
+
+        def consume() -> None:
+            nonlocal nbytes, received
+            while not stop.is_set():
+                msg = stream.get(timeout=0.1)
+                if isinstance(msg, ImageMessage):
+                    latencies.append(msg.latency_ms)
+                    nbytes += msg.image.nbytes
+                    received += 1
+
+        consumer = threading.Thread(target=consume, daemon=True)
+        consumer.start()
+    else:
+        session = open_session(build_config(ZenohConfig(listen=[listen], connect=[])))
+
+        def on_sample(sample) -> None:  # type: ignore[no-untyped-def]
+            nonlocal nbytes, received
+            t_recv = time.time_ns()
+            payload = sample.payload.to_bytes()  # the same copy the client library makes
+            t_pub, _ = struct.unpack("<qq", sample.attachment.to_bytes())
+            with lock:
+                latencies.append((t_recv - t_pub) / 1e6)
+                nbytes += len(payload)
+                received += 1
+
+        sub = session.declare_subscriber("bench/rig/**", on_sample)
+    child = subprocess.Popen(
+        [sys.executable, __file__, "--role", "pub", "--mode", mode, "--connect", listen,
+         "--width", str(width), "--height", str(height), "--seconds", str(seconds),
+         "--congestion", congestion]  # fmt: skip
+    )
+    child.wait(seconds + 60)
+    time.sleep(0.5)
+    if mode == "service":
+        stop.set()
+        consumer.join(5)
+        dropped_by_ring = stream.dropped
+        client.close()
+    else:
+        sub.undeclare()
+        session.close()
+        dropped_by_ring = 0
+    expected = int(seconds * FPS) * len(CAMERAS) * 2
+    lat = np.array(latencies)
+    return {
+        "mode": mode,
+        "size": f"{width}x{height}",
+        "congestion": congestion,
+        "expected": expected,
+        "received": received,
+        "loss": 1 - received / expected,
+        "ring_dropped": dropped_by_ring,
+        "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
+        "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+        "throughput_MBps": nbytes / seconds / 1e6,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--role", default="sub", choices=["sub", "pub"])
+    ap.add_argument("--mode", default="service", choices=["service", "bare"])
+    ap.add_argument("--connect", default="")
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=360)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--congestion", default="drop", choices=["drop", "block"])
+    ap.add_argument("--sizes", default="640x360,1280x720")
+    ap.add_argument("--repeats", type=int, default=2, help="runs per case; the median is reported")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    if args.role == "pub":
+        publish(args.mode, args.connect, args.width, args.height, args.seconds, args.congestion)
+        return
+    rows = []
+    for size in args.sizes.split(","):
+        w, h = (int(v) for v in size.split("x"))
+        for _ in range(args.repeats):
+            for mode in ("bare", "service"):  # interleaved so both see the same machine state
+                row = run_case(mode, w, h, args.seconds, args.congestion)
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    summary = []
+    for size in args.sizes.split(","):
+        def med(mode: str, key: str) -> float:
+            vals = [r[key] for r in rows if r["size"] == size and r["mode"] == mode]
+            return float(np.median(vals))
+
+        summary.append({
+            "size": size,
+            "bare_p50_ms": med("bare", "latency_ms_p50"), "bare_p99_ms": med("bare", "latency_ms_p99"),
+            "service_p50_ms": med("service", "latency_ms_p50"), "service_p99_ms": med("service", "latency_ms_p99"),
+            "p99_ratio_service_over_bare": med("service", "latency_ms_p99") / med("bare", "latency_ms_p99"),
+            "bare_loss": med("bare", "loss"), "service_loss": med("service", "loss"),
+            "service_MBps": med("service", "throughput_MBps"),
+        })  # fmt: skip
+    result = {
+        "benchmark": "transport",
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()} {platform.processor() or ''} {__import__('os').cpu_count()} cores".strip(),
+        "python": platform.python_version(),
+        "zenoh": __import__("zenoh").__version__ if hasattr(__import__("zenoh"), "__version__") else "1.x",
+        "seconds_per_case": args.seconds,
+        "repeats": args.repeats,
+        "congestion": args.congestion,
+        "summary": summary,
+        "runs": rows,
+    }
+    print(json.dumps(summary, indent=2))
+    if args.out:
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
