@@ -27,16 +27,20 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from capture_service.config import CameraConfig, ServiceConfig  # noqa: E402
-from capture_service.sources.mock.rig import MockRig  # noqa: E402
+from capture_service.config import CameraConfig, ServiceConfig
+from capture_service.sources.base import DeviceLost
+from capture_service.sources.mock.rig import MockRig
 
 
 def rig_config(width: int, height: int) -> ServiceConfig:
     cams = [
         CameraConfig(
-            name=f"cam{i}", serial=f"MOCK{i:08d}", width=width, height=height,
+            name=f"cam{i}",
+            serial=f"MOCK{i:08d}",
+            width=width,
+            height=height,
             sync_role="master" if i == 0 else "slave",
-        )  # fmt: skip
+        )
         for i in range(4)
     ]
     return ServiceConfig(cameras=cams)
@@ -49,7 +53,10 @@ def warm(rig: MockRig, n: int) -> dict[str, float]:
             t = time.perf_counter()
             cam.capture(j)
             times.append(time.perf_counter() - t)
-    return {"median_ms": 1000 * float(np.median(times)), "p90_ms": 1000 * float(np.percentile(times, 90))}
+    return {
+        "median_ms": 1000 * float(np.median(times)),
+        "p90_ms": 1000 * float(np.percentile(times, 90)),
+    }
 
 
 def real_time(rig: MockRig, seconds: float) -> dict[str, float]:
@@ -57,11 +64,17 @@ def real_time(rig: MockRig, seconds: float) -> dict[str, float]:
         cam.connect()
     n = int(seconds * 30)
     counts = [0] * len(rig.cameras)
+    stalls = [0] * len(rig.cameras)
 
     def run(i: int) -> None:
+        cam = rig.cameras[i]
         for _ in range(n):
-            rig.cameras[i].read(2.0)
-            counts[i] += 1
+            try:
+                cam.read(2.0)
+                counts[i] += 1
+            except DeviceLost:  # the renderer fell more than 2 s behind: the rig cannot keep up
+                stalls[i] += 1
+                cam.connect()
 
     cpu0, wall0 = time.process_time(), time.perf_counter()
     threads = [threading.Thread(target=run, args=(i,)) for i in range(len(rig.cameras))]
@@ -79,11 +92,14 @@ def real_time(rig: MockRig, seconds: float) -> dict[str, float]:
         "fps_per_camera": frames / len(rig.cameras) / wall,
         "cores": cpu / wall,
         "cpu_ms_per_frame": 1000 * cpu / frames,
+        "stalls": sum(stalls),
     }
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--sizes", default="640x360,1280x720")
     ap.add_argument("--out", type=Path)
@@ -92,7 +108,11 @@ def main() -> None:
     for size in args.sizes.split(","):
         w, h = (int(v) for v in size.split("x"))
         rig = MockRig(rig_config(w, h))
-        row = {"size": size, "warm_capture": warm(rig, 30), "real_time_4x30fps": real_time(rig, args.seconds)}
+        row = {
+            "size": size,
+            "warm_capture": warm(rig, 30),
+            "real_time_4x30fps": real_time(rig, args.seconds),
+        }
         rows.append(row)
         print(json.dumps(row), flush=True)
     result = {

@@ -27,12 +27,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from capture_service.client import CaptureClient, ImageMessage  # noqa: E402
-from capture_service.config import ZenohConfig  # noqa: E402
-from capture_service.frames import CameraInfo, Frame, Intrinsics  # noqa: E402
-from capture_service.transport.keys import Keys  # noqa: E402
-from capture_service.transport.publisher import RigPublisher  # noqa: E402
-from capture_service.transport.session import build_config, open_session  # noqa: E402
+from capture_service.client import CaptureClient, ImageMessage
+from capture_service.config import ZenohConfig
+from capture_service.frames import CameraInfo, Frame, Intrinsics
+from capture_service.transport.keys import Keys
+from capture_service.transport.publisher import RigPublisher
+from capture_service.transport.session import build_config, open_session
 
 CAMERAS = ["cam0", "cam1", "cam2", "cam3"]
 FPS = 30
@@ -47,7 +47,9 @@ def free_port() -> int:
 # --- publisher (child process) ----------------------------------------------------------------
 
 
-def publish(mode: str, connect: str, width: int, height: int, seconds: float, congestion: str) -> None:
+def publish(
+    mode: str, connect: str, width: int, height: int, seconds: float, congestion: str
+) -> None:
     session = open_session(build_config(ZenohConfig(listen=[], connect=[connect])))
     rng = np.random.default_rng(0)
     depth = {c: rng.integers(0, 8000, (height, width), dtype=np.uint16) for c in CAMERAS}
@@ -56,7 +58,10 @@ def publish(mode: str, connect: str, width: int, height: int, seconds: float, co
     time.sleep(1.5)  # let the subscription reach us
     n_frames = int(seconds * FPS)
     if mode == "service":
-        infos = [CameraInfo(c, c, width, height, FPS, 0.001, intr, np.eye(4), "none", "-", "mock") for c in CAMERAS]
+        infos = [
+            CameraInfo(c, c, width, height, FPS, 0.001, intr, np.eye(4), "none", "-", "mock")
+            for c in CAMERAS
+        ]
         pub = RigPublisher(session, Keys("bench", "rig"), infos, congestion=congestion)
         t0 = time.monotonic()
         for k in range(n_frames):
@@ -69,7 +74,9 @@ def publish(mode: str, connect: str, width: int, height: int, seconds: float, co
     else:
         import zenoh
 
-        cc = zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
+        cc = (
+            zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
+        )
         pubs = {
             (c, s): session.declare_publisher(f"bench/rig/{c}/{s}", congestion_control=cc)
             for c in CAMERAS
@@ -80,8 +87,12 @@ def publish(mode: str, connect: str, width: int, height: int, seconds: float, co
             _sleep_until(t0 + k / FPS)
             for c in CAMERAS:
                 # the same copy of the pixels the service's publisher makes
-                pubs[(c, "depth/raw")].put(depth[c].tobytes(), attachment=struct.pack("<qq", time.time_ns(), k))
-                pubs[(c, "ir")].put(ir[c].tobytes(), attachment=struct.pack("<qq", time.time_ns(), k))
+                pubs[(c, "depth/raw")].put(
+                    depth[c].tobytes(), attachment=struct.pack("<qq", time.time_ns(), k)
+                )
+                pubs[(c, "ir")].put(
+                    ir[c].tobytes(), attachment=struct.pack("<qq", time.time_ns(), k)
+                )
         for p in pubs.values():
             p.undeclare()
     time.sleep(1.0)
@@ -135,9 +146,24 @@ def run_case(mode: str, width: int, height: int, seconds: float, congestion: str
 
         sub = session.declare_subscriber("bench/rig/**", on_sample)
     child = subprocess.Popen(
-        [sys.executable, __file__, "--role", "pub", "--mode", mode, "--connect", listen,
-         "--width", str(width), "--height", str(height), "--seconds", str(seconds),
-         "--congestion", congestion]  # fmt: skip
+        [
+            sys.executable,
+            __file__,
+            "--role",
+            "pub",
+            "--mode",
+            mode,
+            "--connect",
+            listen,
+            "--width",
+            str(width),
+            "--height",
+            str(height),
+            "--seconds",
+            str(seconds),
+            "--congestion",
+            congestion,
+        ]
     )
     child.wait(seconds + 60)
     time.sleep(0.5)
@@ -167,7 +193,9 @@ def run_case(mode: str, width: int, height: int, seconds: float, congestion: str
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--role", default="sub", choices=["sub", "pub"])
     ap.add_argument("--mode", default="service", choices=["service", "bare"])
     ap.add_argument("--connect", default="")
@@ -192,7 +220,8 @@ def main() -> None:
                 print(json.dumps(row), flush=True)
     summary = []
     for size in args.sizes.split(","):
-        def med(mode: str, key: str) -> float:
+
+        def med(mode: str, key: str, size: str = size) -> float:
             vals = [r[key] for r in rows if r["size"] == size and r["mode"] == mode]
             return float(np.median(vals))
 
@@ -209,7 +238,9 @@ def main() -> None:
         "date": time.strftime("%Y-%m-%d"),
         "machine": f"{platform.machine()} {platform.processor() or ''} {__import__('os').cpu_count()} cores".strip(),
         "python": platform.python_version(),
-        "zenoh": __import__("zenoh").__version__ if hasattr(__import__("zenoh"), "__version__") else "1.x",
+        "zenoh": __import__("zenoh").__version__
+        if hasattr(__import__("zenoh"), "__version__")
+        else "1.x",
         "seconds_per_case": args.seconds,
         "repeats": args.repeats,
         "congestion": args.congestion,

@@ -171,7 +171,11 @@ def test_listen_command_prints_rates_of_a_running_service(service_process):
     )  # fmt: skip
     service.stop()
     assert result.returncode == 0, result.stderr
-    lines = [line for line in result.stdout.splitlines() if line.startswith("capture/mock/cam1/depth/raw")]
+    lines = [
+        line
+        for line in result.stdout.splitlines()
+        if line.startswith("capture/mock/cam1/depth/raw")
+    ]
     assert len(lines) >= 2
     rates = [float(line.split()[1]) for line in lines[1:]]
     assert all(r > 10 for r in rates)  # frames flow; exact rates belong to benchmarks

@@ -37,6 +37,7 @@ USB_JITTER_NS = 400_000  # mean of the exponential extra delay
 TRIGGER_JITTER_NS = 15_000  # a slave's response to the sync pulse (one sigma)
 DEPTH_SCALE = 0.001
 RENDER_WORKERS = 2
+RENDER_BATCH = 6  # frames rendered ahead per camera, in one go
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,9 @@ class MockRig:
             self._render_cond.notify_all()
 
     def _render_loop(self, cameras: list[MockCamera]) -> None:
+        # Wake when a camera's next frame is due within one period, then render RENDER_BATCH
+        # frames of each camera in a row: consecutive frames of one camera reuse its data
+        # while it is still in the CPU caches.
         lookahead = int(self.period_ns)
         while True:
             with self._render_cond:
@@ -132,9 +136,8 @@ class MockRig:
                     wait = 0.05 if due is None else (due - now - lookahead) / 1e9
                     self._render_cond.wait(wait)
                     continue
-            # everything due within the look-ahead, in trigger order, as one burst
             for cam in sorted(todo, key=lambda c: c.next_render_time_ns()):
-                if cam.next_render_time_ns() - now <= lookahead:
+                while cam.batch_open() and not self._render_stop:
                     cam.render_next()
 
     def wall_ns(self, mono_ns: int) -> int:
@@ -241,8 +244,12 @@ class MockCamera(CameraSource):
         return MockFrame(depth, ir, truth, t_capture, dropped, late)
 
     def wants_render(self) -> bool:
-        """Whether the renderer should produce this camera's next frame (at most two ahead)."""
-        return self._connected and self._render_j < self._next_j + 2
+        """Whether the renderer should start a batch: at most one rendered frame is left."""
+        return self._connected and self._render_j <= self._next_j + 1
+
+    def batch_open(self) -> bool:
+        """Whether the running batch may render one more frame."""
+        return self._connected and self._render_j < self._next_j + RENDER_BATCH
 
     def next_render_time_ns(self) -> int:
         return self.trigger_time_ns(self._render_j)
