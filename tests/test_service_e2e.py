@@ -149,6 +149,14 @@ def test_status_command_reports_a_running_service(service_process):
     with CaptureClient(connect=[endpoint(port)]) as client:
         assert wait_until(lambda: bool(client.status("mock", timeout=0.5)), 30)
         (status,) = client.status("mock")
+        # images cross between processes on one host through Zenoh's shared memory
+        via_shm: list[bool] = []
+        sub = client.session.declare_subscriber(
+            "capture/mock/cam0/depth/raw", lambda s: via_shm.append(s.payload.as_shm() is not None)
+        )
+        assert wait_until(lambda: len(via_shm) >= 20, 10)
+        sub.undeclare()
+        assert sum(via_shm) >= 0.9 * len(via_shm)
     assert status["rig"] == "mock" and set(status["cameras"]) == {"cam0", "cam1", "cam2", "cam3"}
     assert main(["status", "--connect", endpoint(port)]) == 0
     service.stop()

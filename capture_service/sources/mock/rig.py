@@ -30,7 +30,7 @@ from capture_service.sources.mock.scene import Scene
 
 log = logging.getLogger(__name__)
 
-START_LEAD_NS = 300_000_000  # cameras connect before the first trigger
+START_LEAD_NS = 200_000_000  # from the first camera connecting to the first trigger
 READOUT_NS = 8_000_000  # from the start of exposure until the frame leaves the camera
 USB_BASE_NS = 900_000  # fastest USB transfer + driver hand-over
 USB_JITTER_NS = 400_000  # mean of the exponential extra delay
@@ -78,8 +78,18 @@ class MockRig:
         self.master_drift = master.drift if master is not None else 0.0
         for cam in self.cameras:  # the slow part (casting the static room) before the clock starts
             cam.prepare()
-        self.start_ns = time.monotonic_ns() + START_LEAD_NS  # trigger 0
+        self._clock_lock = threading.Lock()
+        self._clock_started = False
+        self.start_ns = time.monotonic_ns() + START_LEAD_NS  # trigger 0, moved by start_clock()
         self.wall_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+
+    def start_clock(self) -> None:
+        """Power the rig on: trigger 0 comes START_LEAD_NS after the first camera connects, so
+        every camera of a rig opened together sees it, however long the service took to start."""
+        with self._clock_lock:
+            if not self._clock_started:
+                self._clock_started = True
+                self.start_ns = time.monotonic_ns() + START_LEAD_NS
 
     # --- rendering --------------------------------------------------------------------------
     # Render workers (one per core, at most two) produce the cameras' frames ahead of their
@@ -121,9 +131,9 @@ class MockRig:
             self._render_cond.notify_all()
 
     def _render_loop(self, cameras: list[MockCamera]) -> None:
-        # Wake when a camera's next frame is due within one period, then render RENDER_BATCH
-        # frames of each camera in a row: consecutive frames of one camera reuse its data
-        # while it is still in the CPU caches.
+        # Sleep until some camera is down to its last rendered frame, then fill every camera's
+        # buffer, earliest trigger first: fewer, longer bursts of work, and no camera waits for
+        # another's batch.
         lookahead = int(self.period_ns)
         while True:
             with self._render_cond:
@@ -136,9 +146,11 @@ class MockRig:
                     wait = 0.05 if due is None else (due - now - lookahead) / 1e9
                     self._render_cond.wait(wait)
                     continue
-            for cam in sorted(todo, key=lambda c: c.next_render_time_ns()):
-                while cam.batch_open() and not self._render_stop:
-                    cam.render_next()
+            while not self._render_stop:
+                open_ = [c for c in cameras if c.batch_open()]
+                if not open_:
+                    break
+                min(open_, key=lambda c: c.next_render_time_ns()).render_next()
 
     def wall_ns(self, mono_ns: int) -> int:
         return mono_ns + self.wall_minus_mono_ns
@@ -277,6 +289,7 @@ class MockCamera(CameraSource):
     # --- CameraSource ------------------------------------------------------------------------
 
     def connect(self) -> CameraInfo:
+        self.rig.start_clock()
         now = time.monotonic_ns()
         if self.unplugged(now):
             raise DeviceUnavailable(f"mock camera {self.name} ({self.config.serial}) is unplugged")
