@@ -62,3 +62,30 @@ def test_status_without_a_service_says_so():
     result = run_cli("status", "--connect", endpoint(port), "--timeout", "0.5")
     assert result.returncode == 1
     assert f"no capture service answered on {endpoint(port)}" in result.stderr
+
+
+def test_camera_backend_not_available_names_the_camera_and_the_fix(tmp_path):
+    cfg = tmp_path / "rs.yaml"
+    cfg.write_text(
+        f"zenoh: {{listen: ['{endpoint(free_port())}']}}\ncameras:\n  - {{name: front, serial: '123', backend: realsense}}\n"
+    )
+    result = run_cli("run", "--config", str(cfg), "--duration", "1")
+    assert result.returncode == 2
+    assert "camera front: backend 'realsense' is not available" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_port_in_use_is_one_clear_message(service_process):
+    from conftest import wait_until
+
+    from capture_service.client import CaptureClient
+
+    port = free_port()
+    first = service_process("run", "--duration", "30", "--listen", endpoint(port))
+    with CaptureClient(connect=[endpoint(port)]) as client:
+        assert wait_until(lambda: bool(client.status("mock", timeout=0.5)), 30)
+    result = run_cli("run", "--duration", "1", "--listen", endpoint(port))
+    first.stop()
+    assert result.returncode == 2
+    assert "cannot open the Zenoh session" in result.stderr
+    assert "Traceback" not in result.stderr
