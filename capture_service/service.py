@@ -61,6 +61,7 @@ class CaptureService:
             config.zenoh, listen=listen, connect=connect, config_file=zenoh_config
         )
         self._stop = threading.Event()
+        self._closing = False  # set once readers are stopped: the dispatcher drains and exits
         self._wake = threading.Condition()
         self._queue: deque[FrameSet | _Late] = deque()
         self._sets_dropped = 0
@@ -142,8 +143,8 @@ class CaptureService:
         for reader in self.readers:
             reader.stop()
         self.assembler.flush()
-        self._closing = True
         with self._wake:
+            self._closing = True
             self._wake.notify_all()
         for thread in self._threads:
             thread.join(10.0)
@@ -182,8 +183,6 @@ class CaptureService:
     def _on_state(self, camera: str, state: CameraState, info: CameraInfo | None) -> None:
         if self.publisher is not None and info is not None:
             self.publisher.publish_info(info, connected=state == "streaming")
-
-    _closing = False
 
     def _dispatch(self) -> None:
         next_status = time.monotonic() + self.config.status_interval_s
