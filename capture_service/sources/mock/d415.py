@@ -74,7 +74,8 @@ class D415DepthModel:
         contrast = np.asarray(cv2.sqrt(cv2.max(mean_sq - mean * mean, 0.0)), dtype=np.float32)
         contrast += p.confidence_noise * self._upsampled_grid(rng, (w // 2, h // 2))
         confident = (contrast > p.contrast_threshold).view(np.uint8)  # (H/2, W/2)
-        grid = rng.standard_normal((self._low[1], self._low[0]), dtype=np.float32)
+        confident = np.asarray(cv2.resize(confident, (w, h), interpolation=cv2.INTER_NEAREST))
+        corr = self._upsampled_grid(rng, (w, h))
         # per-pixel randomness: contiguous cuts at fresh offsets from a pool drawn once
         fine_pool, uniform_pool = _noise_pools()
         a, b = (int(v) for v in rng.integers(0, POOL_SIZE - 2 * self._frame, size=2))
@@ -83,7 +84,7 @@ class D415DepthModel:
         noisy = np.empty((h, w), np.uint16)
         truth = np.empty((h, w), np.uint16)
         _sensor(
-            depth, ir, confident, grid, fine, uniform, self.fb, p.subpixel,
+            depth, ir, confident, corr, fine, uniform, self.fb, p.subpixel,
             p.edge_invalid, IR_NOISE_DN, noisy, truth,
         )  # fmt: skip
         return noisy, truth
@@ -115,7 +116,7 @@ def _sensor(
     depth_mm: npt.NDArray[np.uint16],
     ir: npt.NDArray[np.uint8],
     confident: npt.NDArray[np.uint8],
-    grid: F32,
+    corr: F32,
     fine: npt.NDArray[np.int8],
     uniform: npt.NDArray[np.uint8],
     fb: float,
@@ -127,14 +128,12 @@ def _sensor(
 ) -> None:  # pragma: no cover - compiled
     """The per-pixel D415 model, three passes per row (see the module docstring).
 
-    `confident` `(H/2, W/2)` says where the IR has enough contrast to match; `grid` is coarse
-    unit noise, interpolated into correlated disparity noise; `fine` `(2, H, W)` is per-pixel
-    noise in 1/32 sigma steps (disparity, IR); `uniform` `(H, W)` is uniform bytes for the edge
-    decision. Everything is read once and little is written: on a small shared host the cost
-    is memory traffic more than arithmetic."""
+    `confident` `(H, W)` says where the IR has enough contrast to match; `corr` `(H, W)` is
+    correlated unit noise; `fine` `(2, H, W)` is per-pixel noise in 1/32 sigma steps
+    (disparity, IR); `uniform` `(H, W)` is uniform bytes for the edge decision. Inputs are
+    full-resolution and contiguous and the loops branch-free, so that they compile to vector
+    code (indexing half-resolution maps from here made the kernel three times slower)."""
     h, w = depth_mm.shape
-    ch, cw = confident.shape
-    gh, gw = grid.shape
     f32 = np.float32
     fb32 = f32(fb)
     far_cap, z_min, z_max = f32(2.0 * MAX_Z_M), f32(MIN_Z_M), f32(MAX_Z_M)
@@ -148,12 +147,8 @@ def _sensor(
     valid = np.empty(w, np.bool_)
     col_min = np.empty(w + 2, np.float32)
     col_max = np.empty(w + 2, np.float32)
-    corr = np.empty(w, np.float32)
-    gx_scale = f32((gw - 1) / max(1, w - 1))
-    gy_scale = f32((gh - 1) / max(1, h - 1))
     for y in range(h):
         up, down = max(0, y - 1), min(h - 1, y + 1)
-        cy = min(y >> 1, ch - 1)
         for x in range(w):
             z = _metres(depth_mm[y, x], far_cap)
             zu = _metres(depth_mm[up, x], far_cap)
@@ -164,7 +159,7 @@ def _sensor(
             col_min[x + 1] = min(z, min(zu, zd))
             col_max[x + 1] = max(z, max(zu, zd))
             disp[x] = fb32 / z
-            valid[x] = in_range & (confident[cy, min(x >> 1, cw - 1)] != 0)
+            valid[x] = in_range & (confident[y, x] != 0)
             val = f32(ir[y, x]) + sigma_ir * f32(fine[1, y, x]) + f32(0.5)
             ir[y, x] = np.uint8(min(f32(255.0), max(f32(0.0), val)))
         col_min[0], col_max[0] = col_min[1], col_max[1]
@@ -177,17 +172,6 @@ def _sensor(
             u = f32(x) - disp[x]
             valid[x] = valid[x] & (run_min >= u - f32(0.5))
             run_min = min(run_min, u)
-        # correlated disparity noise along this row, bilinear from the coarse grid
-        gy = f32(y) * gy_scale
-        gy0 = min(int(gy), gh - 2)
-        fy = gy - f32(gy0)
-        for x in range(w):
-            gx = f32(x) * gx_scale
-            gx0 = min(int(gx), gw - 2)
-            fx = gx - f32(gx0)
-            top = grid[gy0, gx0] * (1 - fx) + grid[gy0, gx0 + 1] * fx
-            bottom = grid[gy0 + 1, gx0] * (1 - fx) + grid[gy0 + 1, gx0 + 1] * fx
-            corr[x] = top * (1 - fy) + bottom * fy
         for x in range(w):
             z = z_row[x]
             near = min(col_min[x], min(col_min[x + 1], col_min[x + 2]))
@@ -200,7 +184,7 @@ def _sensor(
             share = (roll - invalid_byte) * inv_fly_range
             d_fly = fb32 / (near + (far - near) * share)
             d = d_fly if flying else disp[x]
-            d += sub_corr * corr[x] + sub_fine * f32(fine[0, y, x])
+            d += sub_corr * corr[y, x] + sub_fine * f32(fine[0, y, x])
             d = np.floor(d * steps + f32(0.5)) * inv_steps  # sub-pixel quantisation
             ok = valid[x] & (flying | ~edge) & (d > f32(0.0))
             mm = min(f32(65535.0), mm_fb / max(d, f32(1e-3)) + f32(0.5))
