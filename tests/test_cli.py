@@ -89,3 +89,14 @@ def test_port_in_use_is_one_clear_message(service_process):
     assert result.returncode == 2
     assert "cannot open the Zenoh session" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_invalid_zenoh_config_file_is_one_line(tmp_path):
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text('{ mode: "peer", listen: ')
+    result = run_cli("run", "--duration", "1", "--zenoh-config", str(bad))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"capture-service: error: {bad}: invalid Zenoh config"
+    )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -43,7 +44,9 @@ def build_config(
         except Exception as exc:  # zenoh raises its own ZError for parse errors
             if not Path(path).exists():
                 raise ConfigError(f"{path}: Zenoh config file not found") from None
-            raise ConfigError(f"{path}: invalid Zenoh config ({exc})") from None
+            # zenoh's parser reports on several lines and names its own source file: keep the gist
+            detail = re.sub(r"\s+at /\S+", "", " ".join(str(exc).split()))
+            raise ConfigError(f"{path}: invalid Zenoh config: {detail}") from None
     else:
         conf = zenoh.Config()
         _insert(conf, "mode", settings.mode)
