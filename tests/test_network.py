@@ -1,0 +1,167 @@
+"""The partial-convolution U-Net: semantics, shapes, gradients, size, ONNX parity."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+ort = pytest.importorskip("onnxruntime")
+
+from conftest import SHARED_DATA  # noqa: E402
+
+from capture_service.training.network import (  # noqa: E402
+    DenoiserNet,
+    PartialUNet,
+    count_macs,
+    count_parameters,
+    partial_conv2d,
+)
+
+REAL_FRAME = SHARED_DATA / "d415_real" / "0_M11_depth_0.png"
+
+
+def naive_partial_conv(x, mask, weight, stride, padding):
+    """Liu et al.'s definition, one output pixel at a time."""
+    n, _, h, w = x.shape
+    c_out, _, k, _ = weight.shape
+    xp = np.pad(x, ((0, 0), (0, 0), (padding, padding), (padding, padding)))
+    mp = np.pad(mask, ((0, 0), (0, 0), (padding, padding), (padding, padding)))
+    h_out = (h + 2 * padding - k) // stride + 1
+    w_out = (w + 2 * padding - k) // stride + 1
+    out = np.zeros((n, c_out, h_out, w_out))
+    new_mask = np.zeros((n, 1, h_out, w_out))
+    for b in range(n):
+        for i in range(h_out):
+            for j in range(w_out):
+                win_x = xp[b, :, i * stride : i * stride + k, j * stride : j * stride + k]
+                win_m = mp[b, :, i * stride : i * stride + k, j * stride : j * stride + k]
+                covered = win_m.sum()
+                if covered > 0:
+                    new_mask[b, 0, i, j] = 1
+                    for o in range(c_out):
+                        out[b, o, i, j] = (weight[o] * win_x * win_m).sum() * (k * k) / covered
+    return out, new_mask
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_partial_conv_matches_the_definition(stride):
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2, 3, 9, 10)).astype(np.float32)
+    mask = (rng.random((2, 1, 9, 10)) > 0.6).astype(np.float32)
+    mask[1, :, :5, :] = 0  # a hole bigger than the window: zero output, zero mask there
+    weight = rng.normal(size=(4, 3, 3, 3)).astype(np.float32)
+    out, new_mask = partial_conv2d(
+        torch.from_numpy(x), torch.from_numpy(mask), torch.from_numpy(weight), stride, 1
+    )
+    ref_out, ref_mask = naive_partial_conv(x, mask, weight, stride, 1)
+    assert np.array_equal(new_mask.numpy(), ref_mask)
+    assert np.allclose(out.numpy(), ref_out, atol=1e-4)
+    assert (out.numpy()[ref_mask.repeat(4, axis=1) == 0] == 0).all()
+
+
+def test_the_paper_sized_network():
+    net = PartialUNet(ndf=8)
+    assert count_parameters(net) == 467_152
+    assert count_macs(net, 360, 640) == pytest.approx(9.56e9, rel=0.01)
+    assert count_macs(net, 720, 1280) == pytest.approx(38.2e9, rel=0.01)
+    assert count_parameters(PartialUNet(ndf=4)) < count_parameters(net) / 3
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 360, 640), (3, 1, 48, 64), (2, 1, 37, 51)])
+def test_any_size_and_batch(shape):
+    net = DenoiserNet(ndf=4).eval()
+    depth = torch.rand(shape) * 4
+    mask = (torch.rand(shape) > 0.5).float()
+    with torch.no_grad():
+        out = net(depth * mask, mask)
+    assert out.shape == shape and torch.isfinite(out).all()
+
+
+def test_invalid_pixels_do_not_leak_into_the_result():
+    """Whatever sits under mask = 0 must not change any output."""
+    net = DenoiserNet(ndf=4).eval()
+    depth = torch.rand(1, 1, 64, 80) * 3 + 0.5
+    mask = (torch.rand(1, 1, 64, 80) > 0.4).float()
+    garbage = depth * mask + (1 - mask) * torch.rand(1, 1, 64, 80) * 100
+    with torch.no_grad():
+        a, b = net(depth * mask, mask), net(garbage, mask)
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_stateless_forward_gives_the_same_answer_twice_and_gradients_flow():
+    net = DenoiserNet(ndf=4)
+    d1 = torch.rand(1, 1, 32, 32)
+    m1 = (d1 > 0.3).float()
+    d2 = torch.rand(1, 1, 48, 40)
+    m2 = (d2 > 0.7).float()
+    with torch.no_grad():
+        first = net(d1 * m1, m1)
+        net(d2 * m2, m2)  # another size and mask in between must not leave state behind
+        again = net(d1 * m1, m1)
+    assert torch.equal(first, again)
+    loss = (net(d1 * m1, m1) * m1).abs().mean()
+    loss.backward()
+    grads = [p.grad for p in net.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def export(net, path: Path) -> None:
+    depth = torch.rand(1, 1, 64, 64)
+    mask = (depth > 0.5).float()
+    axes = {0: "batch", 2: "height", 3: "width"}
+    torch.onnx.export(
+        net, (depth * mask, mask), str(path), input_names=["depth", "mask"],
+        output_names=["denoised"], dynamic_axes={"depth": axes, "mask": axes, "denoised": axes},
+        opset_version=17, dynamo=False,
+    )  # fmt: skip
+
+
+def real_frame() -> tuple[np.ndarray, np.ndarray]:
+    mm = cv2.imread(str(REAL_FRAME), cv2.IMREAD_UNCHANGED)
+    assert mm is not None and mm.dtype == np.uint16 and mm.shape == (360, 640)
+    depth = (mm.astype(np.float32) / 1000.0)[None, None]
+    return depth, (depth > 0).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    torch.manual_seed(0)
+    net = DenoiserNet(ndf=8).eval()
+    # An untrained network's output runs into the thousands; scale its last layer so that it
+    # answers in metres, like a trained one, and 1e-4 m means what it says.
+    depth, mask = real_frame()
+    with torch.no_grad():
+        peak = net(torch.from_numpy(depth), torch.from_numpy(mask)).abs().max()
+        net.net.dec1_1.conv.weight.mul_(5.0 / peak)
+    path = tmp_path_factory.mktemp("onnx") / "denoiser.onnx"
+    export(net, path)
+    return net, ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 360, 640), (2, 1, 120, 200), (1, 1, 37, 51)])
+def test_onnxruntime_matches_torch_on_sparse_depth(exported, shape):
+    net, session = exported
+    rng = np.random.default_rng(1)
+    depth = (rng.random(shape) * 5).astype(np.float32)
+    mask = (rng.random(shape) > 0.6).astype(np.float32)  # 60 % invalid, as on a D415
+    depth *= mask
+    with torch.no_grad():
+        ref = net(torch.from_numpy(depth), torch.from_numpy(mask)).numpy()
+    (out,) = session.run(None, {"depth": depth, "mask": mask})
+    assert out.shape == shape
+    assert np.abs(out - ref).max() < 1e-4
+
+
+def test_onnxruntime_matches_torch_on_a_real_d415_frame(exported):
+    net, session = exported
+    depth, mask = real_frame()
+    assert 0.5 < 1 - mask.mean() < 0.65  # the frame is about 59 % invalid
+    with torch.no_grad():
+        ref = net(torch.from_numpy(depth), torch.from_numpy(mask)).numpy()
+    (out,) = session.run(None, {"depth": depth, "mask": mask})
+    assert np.abs(out - ref).max() < 1e-4
