@@ -66,6 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
     devices = sub.add_parser("devices", help="list attached RealSense cameras")
     devices.set_defaults(handler=cmd_devices)
 
+    export = sub.add_parser(
+        "export", help="export a denoiser checkpoint to ONNX with its model card (train extra)"
+    )
+    export.add_argument("checkpoint", type=Path, help="a checkpoint written by training")
+    export.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.onnx")
+    export.set_defaults(handler=cmd_export)
+
     status = sub.add_parser("status", help="ask a running service for its health")
     status.add_argument("--rig", default="*", help="rig name (all rigs)")
     status.add_argument("--timeout", type=float, default=2.0, metavar="S")
@@ -202,6 +209,21 @@ def _print_report(
 def cmd_devices(args: argparse.Namespace) -> int:
     print("RealSense support is not built in yet: no cameras can be listed.")
     print("The mock rig (backend: mock) simulates four D415s: run `capture-service run`.")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    try:
+        from capture_service.training.export import export_onnx
+    except ImportError as exc:
+        raise UserError(
+            f"export needs the train extra ({exc.name} is missing): pip install 'capture-service[train]'"
+        ) from None
+    card = export_onnx(args.checkpoint, args.output)
+    print(
+        f"wrote {args.output} ({card['onnx']['bytes']} bytes, sha256 {card['onnx']['sha256'][:12]}…)"
+        f" and {args.output.with_suffix('.json')}"
+    )
     return 0
 
 

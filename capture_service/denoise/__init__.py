@@ -1,0 +1,1 @@
+"""Depth denoising at run time: the ONNX model through onnxruntime. Never imports torch."""

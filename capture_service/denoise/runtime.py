@@ -1,0 +1,167 @@
+"""Loads a denoiser model (`.onnx` + model card) and runs it with onnxruntime.
+
+The model card is checked before the model is trusted: it must exist beside the `.onnx`, and
+the file's sha256 must match it, so a truncated copy or a swapped file is a clear start-up
+error instead of a wrong depth map.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import onnxruntime as ort
+
+from capture_service.errors import UserError
+
+log = logging.getLogger(__name__)
+
+# config names -> onnxruntime providers, in the order they are preferred
+PROVIDERS = {
+    "tensorrt": "TensorrtExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "openvino": "OpenVINOExecutionProvider",
+    "cpu": "CPUExecutionProvider",
+}
+
+
+class ModelError(UserError):
+    """A model file or card that cannot be used."""
+
+
+@dataclass(frozen=True)
+class ModelCard:
+    name: str
+    ndf: int
+    depth_clip_m: tuple[float, float]
+    sha256: str
+    raw: dict[str, Any]
+
+    @staticmethod
+    def load(onnx_path: Path) -> ModelCard:
+        card_path = onnx_path.with_suffix(".json")
+        try:
+            raw = json.loads(card_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ModelError(
+                f"{card_path}: model card not found; a model is {onnx_path.stem}.onnx with its "
+                f"{onnx_path.stem}.json beside it (`capture-service export` writes both)"
+            ) from None
+        except (OSError, ValueError) as exc:
+            raise ModelError(f"{card_path}: unreadable model card ({exc})") from None
+        try:
+            lo, hi = raw["depth_clip_m"]
+            return ModelCard(
+                name=str(raw["name"]),
+                ndf=int(raw["ndf"]),
+                depth_clip_m=(float(lo), float(hi)),
+                sha256=str(raw["onnx"]["sha256"]),
+                raw=raw,
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelError(f"{card_path}: model card lacks or mangles {exc}") from None
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def choose_providers(wanted: list[str]) -> list[str]:
+    """The wanted providers that this onnxruntime build has, in order; CPU always last."""
+    unknown = [w for w in wanted if w not in PROVIDERS]
+    if unknown:
+        raise ModelError(f"unknown execution provider(s) {unknown}; choose from {list(PROVIDERS)}")
+    available = set(ort.get_available_providers())
+    chosen = [PROVIDERS[w] for w in wanted if PROVIDERS[w] in available]
+    missing = [w for w in wanted if PROVIDERS[w] not in available]
+    if missing:
+        log.warning(
+            "execution provider(s) %s not available in this onnxruntime; falling back", missing
+        )
+    if PROVIDERS["cpu"] not in chosen:
+        chosen.append(PROVIDERS["cpu"])
+    return chosen
+
+
+class Denoiser:
+    """One loaded model. `denoise()` is safe to call from several threads."""
+
+    def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int | None = None,
+                 warmup_shape: tuple[int, int] = (360, 640)) -> None:  # fmt: skip
+        path = Path(path)
+        if not path.is_file():
+            raise ModelError(f"{path}: model file not found")
+        self.card = ModelCard.load(path)
+        actual = file_sha256(path)
+        if actual != self.card.sha256:
+            raise ModelError(
+                f"{path}: sha256 {actual[:12]}… does not match its model card ({self.card.sha256[:12]}…);"
+                " the file is truncated or not the model the card describes: export it again"
+            )
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads:
+            options.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(
+                str(path), sess_options=options, providers=choose_providers(providers or ["cpu"])
+            )
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ModelError(f"{path}: onnxruntime cannot load the model ({exc})") from None
+        self.providers = self.session.get_providers()
+        self.model_id = f"{self.card.name}@{self.card.sha256[:12]}"
+        names = {i.name for i in self.session.get_inputs()}
+        if names != {"depth", "mask"}:
+            raise ModelError(f"{path}: model inputs are {sorted(names)}, expected depth and mask")
+        t0 = time.perf_counter()
+        self.denoise(np.full(warmup_shape, 1500, np.uint16), 0.001)  # warm-up
+        log.info(
+            "denoiser %s on %s (warm-up %.0f ms)",
+            self.model_id,
+            ", ".join(self.providers),
+            1000 * (time.perf_counter() - t0),
+        )
+
+    def denoise_metres(self, depth_m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """`(N, 1, H, W)` or `(H, W)` float32 metres (0 = invalid) -> the same shape, zero
+        exactly where the input is zero."""
+        if depth_m.dtype != np.float32:
+            raise ValueError(f"depth must be float32 metres, got {depth_m.dtype}")
+        batch = depth_m if depth_m.ndim == 4 else depth_m[None, None]
+        if batch.ndim != 4 or batch.shape[1] != 1:
+            raise ValueError(f"depth must be (H, W) or (N, 1, H, W), got {depth_m.shape}")
+        if not np.isfinite(batch).all():
+            raise ValueError("depth has NaN or infinite values")
+        lo, hi = self.card.depth_clip_m
+        mask = (batch > 0).astype(np.float32)
+        clipped = np.clip(batch, lo, hi) * mask
+        (out,) = self.session.run(["denoised"], {"depth": clipped, "mask": mask})
+        out = np.clip(out, lo, hi) * mask
+        return out if depth_m.ndim == 4 else out[0, 0]
+
+    def denoise(self, depth: npt.NDArray[np.uint16], depth_scale: float) -> npt.NDArray[np.uint16]:
+        """A z16 depth map `(H, W)` in units of `depth_scale` metres -> denoised z16 `(H, W)`,
+        zero exactly where the input is zero."""
+        if depth.dtype != np.uint16 or depth.ndim != 2:
+            raise ValueError(
+                f"depth must be a (H, W) uint16 image, got {depth.dtype} {depth.shape}"
+            )
+        metres = depth.astype(np.float32) * np.float32(depth_scale)
+        out = self.denoise_metres(metres)
+        units = np.rint(out / np.float32(depth_scale))
+        result = np.clip(units, 0, 65535).astype(np.uint16)
+        result[depth == 0] = 0
+        # a valid input pixel stays valid: a prediction that rounds to 0 becomes 1 unit
+        result[(depth > 0) & (result == 0)] = 1
+        return result

@@ -1,0 +1,106 @@
+"""Checkpoints and their export to ONNX with a model card (`models/<name>.onnx` + `.json`)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from capture_service.errors import UserError
+from capture_service.training.network import DenoiserNet, count_macs, count_parameters
+
+OPSET = 17
+ARCHITECTURE = "partial-convolution U-Net (Sterzentsenko et al., ICCV 2019)"
+
+
+def save_checkpoint(model: DenoiserNet, path: Path, training: dict[str, Any] | None = None,
+                    depth_clip_m: tuple[float, float] = (0.0, 10.0)) -> None:  # fmt: skip
+    """Weights plus what the model card needs: width, depth clip and how it was trained."""
+    torch.save(
+        {
+            "format": "capture-service/denoiser-checkpoint/1",
+            "ndf": model.net.ndf,
+            "depth_clip_m": list(depth_clip_m),
+            "training": training or {"data": "none (untrained)", "steps": 0},
+            "state_dict": model.state_dict(),
+        },
+        path,
+    )
+
+
+def load_checkpoint(path: Path) -> tuple[DenoiserNet, dict[str, Any]]:
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise UserError(f"{path}: checkpoint not found") from None
+    except Exception as exc:
+        raise UserError(f"{path}: not a readable checkpoint ({exc})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != "capture-service/denoiser-checkpoint/1":
+        raise UserError(f"{path}: not a capture-service denoiser checkpoint")
+    model = DenoiserNet(int(ckpt["ndf"]))
+    model.load_state_dict(ckpt["state_dict"])
+    return model.eval(), ckpt
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def export_onnx(
+    checkpoint: Path, out: Path, metrics: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """Write `out` (.onnx) and its model card `out.with_suffix('.json')`; return the card."""
+    if out.suffix != ".onnx":
+        raise UserError(f"{out}: the output must be a .onnx file")
+    model, ckpt = load_checkpoint(checkpoint)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    depth = torch.rand(1, 1, 64, 64) * 4
+    mask = (depth > 1).float()
+    axes = {0: "batch", 2: "height", 3: "width"}
+    started = time.perf_counter()
+    torch.onnx.export(
+        model, (depth * mask, mask), str(out), input_names=["depth", "mask"],
+        output_names=["denoised"], dynamic_axes={"depth": axes, "mask": axes, "denoised": axes},
+        opset_version=OPSET, dynamo=False,
+    )  # fmt: skip
+    card = {
+        "format": "capture-service/model-card/1",
+        "name": out.stem,
+        "architecture": ARCHITECTURE,
+        "ndf": model.net.ndf,
+        "parameters": count_parameters(model),
+        "gmac_640x360": round(count_macs(model.net, 360, 640) / 1e9, 3),
+        "inputs": {
+            "depth": "float32 (N, 1, H, W), metres, 0 = invalid",
+            "mask": "float32 (N, 1, H, W), 1 where depth > 0",
+        },
+        "outputs": {"denoised": "float32 (N, 1, H, W), metres; multiply by mask"},
+        "input_normalisation": "none: depth in metres",
+        "depth_clip_m": ckpt["depth_clip_m"],
+        "training": ckpt["training"],
+        "metrics": metrics or {},
+        "onnx": {
+            "file": out.name,
+            "opset": OPSET,
+            "bytes": out.stat().st_size,
+            "sha256": sha256(out),
+        },
+        "exported": {
+            "date": time.strftime("%Y-%m-%d"),
+            "torch": torch.__version__,
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+            "seconds": round(time.perf_counter() - started, 2),
+        },
+    }
+    out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    return card
