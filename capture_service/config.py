@@ -101,10 +101,22 @@ class MockRigConfig(_Model):
 
 
 class DenoiserConfig(_Model):
-    enabled: bool = False
-    model: Path | None = None
-    providers: list[str] = Field(default_factory=lambda: ["cpu"])
-    threads: int | None = Field(None, ge=1)
+    enabled: bool = Field(False, description="Denoise every set it can and publish depth/denoised.")
+    model: Path | None = Field(
+        None, description="The .onnx model (its .json model card beside it)."
+    )
+    providers: list[str] = Field(
+        default_factory=lambda: ["cpu"],
+        description="Execution providers in order of preference: tensorrt, cuda, openvino, cpu.",
+    )
+    threads: int | None = Field(None, ge=1, description="onnxruntime intra-op threads per worker.")
+    workers: int = Field(1, ge=1, le=16, description="Parallel denoise workers.")
+
+    @model_validator(mode="after")
+    def _needs_model(self) -> DenoiserConfig:
+        if self.enabled and self.model is None:
+            raise ValueError("denoiser.enabled needs denoiser.model (a .onnx file)")
+        return self
 
 
 class RecorderConfig(_Model):

@@ -12,6 +12,7 @@ from typing import Any
 
 from capture_service import __version__
 from capture_service.config import ServiceConfig, dump_config
+from capture_service.denoise.stage import DenoiseStage
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
@@ -75,6 +76,7 @@ class CaptureService:
         self.readers: list[CameraReader] = []
         self.session: Any = None
         self.publisher: RigPublisher | None = None
+        self.denoise: DenoiseStage | None = None
         self.assembler = SyncAssembler(
             [c.name for c in config.cameras],
             config.tolerance_ns(),
@@ -87,6 +89,18 @@ class CaptureService:
 
     def start(self) -> None:
         sources = create_sources(self.config)
+        denoiser = None
+        if self.config.denoiser.enabled and self.config.denoiser.model is not None:
+            from capture_service.denoise.runtime import Denoiser
+
+            cam = self.config.cameras[0]
+            denoiser = Denoiser(
+                self.config.denoiser.model,
+                providers=self.config.denoiser.providers,
+                # one thread each by default: inference then runs in the (niced) worker thread
+                threads=self.config.denoiser.threads or 1,
+                warmup_shape=(cam.height, cam.width),
+            )
         self.session = open_session(self._zenoh_conf)
         try:
             infos = [self._initial_info(s) for s in sources]
@@ -96,12 +110,17 @@ class CaptureService:
                 infos,
                 congestion=self.config.zenoh.congestion_control,
                 truth=self.config.mock.truth,
+                denoised=denoiser is not None,
                 status_provider=self.status,
                 config_provider=lambda: dump_config(self.config),
             )
         except BaseException:
             self.session.close()
             raise
+        if denoiser is not None:
+            self.denoise = DenoiseStage(
+                denoiser, self._publish_denoised, workers=self.config.denoiser.workers
+            )
         self._started_ns = time.monotonic_ns()
         self.readers = [CameraReader(s, self.assembler.push, self._on_state) for s in sources]
         dispatcher = threading.Thread(target=self._dispatch, name="dispatch", daemon=True)
@@ -148,6 +167,8 @@ class CaptureService:
             self._wake.notify_all()
         for thread in self._threads:
             thread.join(10.0)
+        if self.denoise is not None:
+            self.denoise.close()
         if self.publisher is not None:
             self.publisher.close()
             self.publisher = None
@@ -231,6 +252,15 @@ class CaptureService:
             pub.publish_frameset(item)
             self._sets_published += 1
             self._skew_ms.append(item.skew_ns / 1e6)
+            if self.denoise is not None:
+                self.denoise.submit(item)
+
+    def _publish_denoised(
+        self, frame: Frame, depth: Any, set_id: int, t_sync_ns: int, t_ms: float
+    ) -> None:
+        pub, stage = self.publisher, self.denoise
+        if pub is not None and stage is not None:
+            pub.publish_denoised(frame, depth, set_id, t_sync_ns, stage.denoiser.model_id, t_ms)
 
     def _update_rates(self, dt: float) -> None:
         for m in self._metrics.values():
@@ -279,7 +309,7 @@ class CaptureService:
                 "skew_ms_p50": _percentile(self._skew_ms, 0.5),
                 "skew_ms_max": max(self._skew_ms) if self._skew_ms else None,
             },
-            "denoiser": {"enabled": False},
+            "denoiser": self.denoise.status() if self.denoise else {"enabled": False},
             "recorder": {"state": "off"},
         }
 
@@ -293,7 +323,16 @@ class CaptureService:
         p50, p99 = _percentile(lat, 0.5), _percentile(lat, 0.99)
         sync = self.assembler.stats
         lat_txt = f"{p50:.1f}/{p99:.1f} ms" if p50 is not None and p99 is not None else "-"
-        return (
+        line = (
             f"{cams} | sets {self._set_rate:4.1f}/s partial {sync.partial} dropped {self._sets_dropped}"
             f" | publish latency p50/p99 {lat_txt}"
         )
+        if self.denoise is not None:
+            d = self.denoise.status()
+            err = d["error_vs_truth"]
+            assert isinstance(err, dict)
+            raw, den = err["raw"]["mae_mm"], err["denoised"]["mae_mm"]
+            line += f" | denoised {d['sets_done']} sets, skipped {d['skipped']}"
+            if raw is not None:
+                line += f", MAE vs truth raw {raw:.1f} mm -> denoised {den:.1f} mm"
+        return line

@@ -31,6 +31,7 @@ class RigPublisher:
         cameras: list[CameraInfo],
         congestion: str = "drop",
         truth: bool = False,
+        denoised: bool = False,
         status_provider: Callable[[], dict[str, Any]] | None = None,
         config_provider: Callable[[], dict[str, Any]] | None = None,
     ) -> None:
@@ -47,6 +48,7 @@ class RigPublisher:
         self._depth: dict[str, zenoh.Publisher] = {}
         self._ir: dict[str, zenoh.Publisher] = {}
         self._truth: dict[str, zenoh.Publisher] = {}
+        self._denoised: dict[str, zenoh.Publisher] = {}
         self._info: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         for cam in cameras:
@@ -54,6 +56,8 @@ class RigPublisher:
             self._ir[cam.name] = self._publisher(keys.ir(cam.name), cc)
             if truth:
                 self._truth[cam.name] = self._publisher(keys.depth(cam.name, "truth"), cc)
+            if denoised:
+                self._denoised[cam.name] = self._publisher(keys.depth(cam.name, "denoised"), cc)
             self._info[cam.name] = self._publisher(
                 keys.info(cam.name), zenoh.CongestionControl.BLOCK
             )
@@ -136,6 +140,29 @@ class RigPublisher:
             payload, attachment = encode_image(frame.truth, meta)
             self._truth[frame.camera].put(payload, attachment=attachment)
         return t_pub
+
+    def publish_denoised(
+        self, frame: Frame, depth: Any, set_id: int, t_sync_ns: int, model: str, t_denoise_ms: float
+    ) -> None:
+        """The denoised copy of a raw frame: same set, frame and t_sync_ns, plus the model."""
+        meta = {
+            "rig": self._rig,
+            "camera": frame.camera,
+            "serial": frame.serial,
+            "stream": "depth",
+            "stage": "denoised",
+            "depth_scale": frame.depth_scale,
+            "set": set_id,
+            "frame": frame.frame_number,
+            "t_device_ns": frame.t_device_ns,
+            "t_sync_ns": t_sync_ns,
+            "t_host_ns": frame.t_host_ns,
+            "model": model,
+            "t_denoise_ms": round(t_denoise_ms, 3),
+            "t_pub_ns": time.time_ns(),
+        }
+        payload, attachment = encode_image(depth, meta)
+        self._denoised[frame.camera].put(payload, attachment=attachment)
 
     def publish_frameset(self, fs: FrameSet) -> None:
         self._frameset.put(

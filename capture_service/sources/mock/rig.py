@@ -361,7 +361,7 @@ class MockCamera(CameraSource):
                 t_global_ns=self._clock.to_host(t_device, t_host),
                 t_host_ns=t_host,
                 intrinsics=self.info.intrinsics,
-                truth=shot.truth if self.rig.truth else None,
+                truth=shot.truth,  # always: the live denoising error is measured against it
             )
 
     def disconnect(self) -> None:

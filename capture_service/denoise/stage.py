@@ -1,0 +1,149 @@
+"""The denoise stage: workers that always take the newest frame set.
+
+When inference is slower than capture, sets that were overtaken before a worker got to them
+are skipped (and counted); nothing queues up, so the raw streams keep their rate whatever
+the denoiser does.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from capture_service.denoise.runtime import Denoiser
+from capture_service.frames import Frame, FrameSet
+
+log = logging.getLogger(__name__)
+
+WORKER_NICE = 10
+
+PublishDenoised = Callable[[Frame, npt.NDArray[np.uint16], int, int, float], None]
+
+
+@dataclass
+class ErrorStats:
+    """Error against the clean depth (mock rig), millimetres, over pixels valid in both."""
+
+    abs_sum: float = 0.0
+    sq_sum: float = 0.0
+    pixels: int = 0
+
+    def add(self, estimate: npt.NDArray[np.uint16], truth: npt.NDArray[np.uint16], valid: npt.NDArray[np.bool_], mm_per_unit: float) -> None:  # fmt: skip
+        diff = (estimate[valid].astype(np.float64) - truth[valid].astype(np.float64)) * mm_per_unit
+        self.abs_sum += float(np.abs(diff).sum())
+        self.sq_sum += float(np.square(diff).sum())
+        self.pixels += int(valid.sum())
+
+    def summary(self) -> dict[str, float | None]:
+        if not self.pixels:
+            return {"mae_mm": None, "rmse_mm": None}
+        return {
+            "mae_mm": round(self.abs_sum / self.pixels, 3),
+            "rmse_mm": round(float(np.sqrt(self.sq_sum / self.pixels)), 3),
+        }
+
+
+@dataclass
+class DenoiseStats:
+    sets_in: int = 0
+    sets_done: int = 0
+    frames_done: int = 0
+    skipped: int = 0
+    errors: int = 0
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
+    raw_error: ErrorStats = field(default_factory=ErrorStats)
+    denoised_error: ErrorStats = field(default_factory=ErrorStats)
+
+
+class DenoiseStage:
+    def __init__(self, denoiser: Denoiser, publish: PublishDenoised, workers: int = 1) -> None:
+        self.denoiser = denoiser
+        self._publish = publish
+        self._cond = threading.Condition()
+        self._newest: FrameSet | None = None
+        self._stop = False
+        self.stats = DenoiseStats()
+        self._threads = [
+            threading.Thread(target=self._run, name=f"denoise-{i}", daemon=True)
+            for i in range(workers)
+        ]
+        for t in self._threads:
+            t.start()
+
+    def submit(self, fs: FrameSet) -> None:
+        """Offer the newest set (never blocks). An older set still waiting is skipped."""
+        with self._cond:
+            self.stats.sets_in += 1
+            if self._newest is not None:
+                self.stats.skipped += 1
+            self._newest = fs
+            self._cond.notify()
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        for t in self._threads:
+            t.join(timeout_s)
+
+    def _run(self) -> None:
+        # Capture comes first: the worker runs niced, so on a small host the readers and
+        # publishers keep their rate and denoising takes what CPU is left.
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORKER_NICE)
+        except (AttributeError, OSError):  # not on Linux, or not allowed
+            log.debug("could not lower the denoise worker's priority", exc_info=True)
+        while True:
+            with self._cond:
+                while self._newest is None and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+                fs, self._newest = self._newest, None
+            assert fs is not None
+            for frame in fs.frames.values():
+                try:
+                    self._denoise_frame(frame, fs)
+                except Exception:  # one bad frame must not stop the stage
+                    self.stats.errors += 1
+                    log.exception("%s: denoising frame %d failed", frame.camera, frame.frame_number)
+            self.stats.sets_done += 1
+
+    def _denoise_frame(self, frame: Frame, fs: FrameSet) -> None:
+        t0 = time.perf_counter()
+        denoised = self.denoiser.denoise(frame.depth, frame.depth_scale)
+        t_ms = 1000 * (time.perf_counter() - t0)
+        self._publish(frame, denoised, fs.set_id, fs.t_sync_ns, t_ms)
+        self.stats.frames_done += 1
+        self.stats.latency_ms.append(t_ms)
+        if frame.truth is not None:
+            valid = (frame.depth > 0) & (frame.truth > 0)
+            mm = frame.depth_scale * 1000.0
+            self.stats.raw_error.add(frame.depth, frame.truth, valid, mm)
+            self.stats.denoised_error.add(denoised, frame.truth, valid, mm)
+
+    def status(self) -> dict[str, object]:
+        lat = sorted(self.stats.latency_ms)
+        return {
+            "enabled": True,
+            "model": self.denoiser.model_id,
+            "providers": self.denoiser.providers,
+            "sets_in": self.stats.sets_in,
+            "sets_done": self.stats.sets_done,
+            "frames_done": self.stats.frames_done,
+            "skipped": self.stats.skipped,
+            "errors": self.stats.errors,
+            "latency_ms_p50": lat[len(lat) // 2] if lat else None,
+            "error_vs_truth": {
+                "raw": self.stats.raw_error.summary(),
+                "denoised": self.stats.denoised_error.summary(),
+            },
+        }

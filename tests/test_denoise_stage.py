@@ -1,0 +1,101 @@
+"""The denoise stage in the running service, and its newest-set-wins scheduling."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import endpoint, free_port  # noqa: E402
+from test_service_e2e import Collector, published_counts  # noqa: E402
+
+from capture_service.client import CaptureClient  # noqa: E402
+from capture_service.denoise.runtime import Denoiser  # noqa: E402
+from capture_service.denoise.stage import DenoiseStage  # noqa: E402
+from capture_service.frames import Frame, FrameSet, Intrinsics  # noqa: E402
+from capture_service.training.export import export_onnx, save_checkpoint  # noqa: E402
+from capture_service.training.network import DenoiserNet  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    torch.manual_seed(1)
+    folder = tmp_path_factory.mktemp("model")
+    save_checkpoint(DenoiserNet(ndf=2), folder / "net.pt", depth_clip_m=(0.3, 10.0))
+    export_onnx(folder / "net.pt", folder / "tiny.onnx")
+    return folder / "tiny.onnx"
+
+
+def test_a_slow_denoiser_skips_old_sets_and_never_queues(tiny_model):
+    den = Denoiser(tiny_model, warmup_shape=(360, 640))
+    done: list[tuple[int, str]] = []
+    stage = DenoiseStage(den, lambda f, d, set_id, t, ms: done.append((set_id, f.camera)))
+    intr = Intrinsics(640, 360, 500, 500, 320, 180)
+    depth = np.full((360, 640), 1500, np.uint16)
+    ir = np.zeros((360, 640), np.uint8)
+    for k in range(60):  # 60 sets at once: far faster than it can denoise
+        frames = {c: Frame(c, c, depth, ir, 0.001, k, 0, 0, 0, intr) for c in ("a", "b")}
+        stage.submit(FrameSet(k, 0, frames))
+    time.sleep(1.0)
+    stage.close()
+    sets_done = sorted({s for s, _ in done})
+    assert stage.stats.sets_in == 60
+    assert stage.stats.sets_done + stage.stats.skipped >= 59  # done or skipped, nothing queued
+    assert stage.stats.skipped > 30
+    assert 59 in sets_done  # the newest set is always served
+    assert all(len([1 for s, _ in done if s == k]) == 2 for k in sets_done)  # whole sets
+
+
+def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, service_process):
+    client_port, service_port = free_port(), free_port()
+    cfg = tmp_path / "rig.yaml"
+    cfg.write_text(
+        f"zenoh: {{listen: ['{endpoint(service_port)}'], connect: ['{endpoint(client_port)}']}}\n"
+        "cameras:\n" + "".join(
+            f"  - {{name: cam{i}, serial: S{i}, sync_role: {'master' if i == 0 else 'slave'}}}\n"
+            for i in range(4)
+        ) + f"denoiser: {{enabled: true, model: '{tiny_model}'}}\nstatus_interval_s: 0.5\n"
+    )  # fmt: skip
+    with CaptureClient(listen=[endpoint(client_port)], connect=[]) as client:
+        collector = Collector(client, "capture/mock/**", keep_every=1)
+        service = service_process("run", "--config", str(cfg), "--duration", "8")
+        assert service.wait(60) == 0, service.output[-3000:]
+        time.sleep(0.5)
+        collector.stop()
+
+    raw = {(m["camera"], m["frame"]): m for k, m, _ in collector.images if k.endswith("/depth/raw")}
+    den = [(k, m) for k, m, _ in collector.images if k.endswith("/depth/denoised")]
+    assert den, service.output[-2000:]
+    # raw keeps its full rate whatever the denoiser does
+    published = published_counts(service.output)
+    per_cam = defaultdict(int)
+    for cam, _ in raw:
+        per_cam[cam] += 1
+    assert all(per_cam[c] >= 0.99 * published[c] for c in published)
+    for _key, meta in den:
+        twin = raw[(meta["camera"], meta["frame"])]
+        assert meta["stage"] == "denoised" and meta["format"] == "z16"
+        assert (meta["set"], meta["t_sync_ns"]) == (twin["set"], twin["t_sync_ns"])
+        assert meta["model"].startswith("tiny@") and meta["t_denoise_ms"] > 0
+    # zero exactly where raw is zero
+    checked = 0
+    for key, meta in den[:8]:
+        raw_key = key.replace("/depth/denoised", "/depth/raw")
+        raw_img = collector.kept.get((raw_key, meta["frame"]))
+        den_img = collector.kept.get((key, meta["frame"]))
+        if raw_img is not None and den_img is not None:
+            assert np.array_equal(den_img == 0, raw_img == 0)
+            checked += 1
+    assert checked > 0
+    statuses = [m.data for m in collector.json if m.key == "capture/mock/status"]
+    d = statuses[-1]["denoiser"]
+    assert d["enabled"] is True and d["frames_done"] > 0 and d["model"].startswith("tiny@")
+    err = d["error_vs_truth"]
+    assert err["raw"]["mae_mm"] > 0 and err["denoised"]["mae_mm"] > 0
+    assert "denoised" in service.output and "MAE vs truth" in service.output
+    json.dumps(statuses[-1])  # plain JSON all the way down
