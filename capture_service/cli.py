@@ -8,6 +8,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 from collections import defaultdict
 from collections.abc import Sequence
@@ -65,6 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     devices = sub.add_parser("devices", help="list attached RealSense cameras")
     devices.set_defaults(handler=cmd_devices)
+
+    denoise = sub.add_parser(
+        "denoise", help="a stand-alone denoise worker: subscribes raw, publishes denoised"
+    )
+    denoise.add_argument("--model", type=Path, required=True, metavar="FILE.onnx")
+    denoise.add_argument("--providers", default="cpu", help="e.g. tensorrt,cuda,cpu (cpu)")
+    denoise.add_argument("--threads", type=int, metavar="N", help="onnxruntime threads")
+    denoise.add_argument("--rig", default="*", help="rig name (all rigs)")
+    denoise.add_argument("--prefix", default="capture")
+    denoise.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    _add_zenoh_flags(denoise, "none")
+    denoise.set_defaults(handler=cmd_denoise)
 
     export = sub.add_parser(
         "export", help="export a denoiser checkpoint to ONNX with its model card (train extra)"
@@ -209,6 +222,27 @@ def _print_report(
 def cmd_devices(args: argparse.Namespace) -> int:
     print("RealSense support is not built in yet: no cameras can be listed.")
     print("The mock rig (backend: mock) simulates four D415s: run `capture-service run`.")
+    return 0
+
+
+def cmd_denoise(args: argparse.Namespace) -> int:
+    from capture_service.denoise.runtime import Denoiser
+    from capture_service.denoise.worker import DenoiseWorker
+    from capture_service.transport.session import build_config, client_settings, open_session
+
+    denoiser = Denoiser(args.model, providers=args.providers.split(","), threads=args.threads)
+    settings = client_settings(connect=args.connect, listen=args.listen)
+    conf = build_config(settings, config_file=args.zenoh_config)
+    session = open_session(conf)
+    stopped = threading.Event()
+    _install_stop_handlers(stopped.set)
+    worker = DenoiseWorker(session, denoiser, prefix=args.prefix, rig=args.rig)
+    log.info("denoising %s/%s/*/depth/raw with %s", args.prefix, args.rig, denoiser.model_id)
+    try:
+        stopped.wait(args.duration)
+    finally:
+        worker.close()
+        session.close()
     return 0
 
 

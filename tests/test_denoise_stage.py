@@ -99,3 +99,47 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, servi
     assert err["raw"]["mae_mm"] > 0 and err["denoised"]["mae_mm"] > 0
     assert "denoised" in service.output and "MAE vs truth" in service.output
     json.dumps(statuses[-1])  # plain JSON all the way down
+
+
+def test_stand_alone_worker_denoises_a_running_service(tiny_model, service_process):
+    from conftest import wait_until
+
+    service_port, worker_port = free_port(), free_port()
+    service = service_process("run", "--duration", "40", "--listen", endpoint(service_port))
+    worker = service_process(
+        "denoise", "--model", str(tiny_model), "--connect", endpoint(service_port),
+        "--listen", endpoint(worker_port), "--duration", "40",
+    )  # fmt: skip
+    raw_meta: dict[tuple[str, int], dict] = {}
+    raw_zero: dict[tuple[str, int], np.ndarray] = {}
+    den_meta: list[dict] = []
+    den_zero_matches: list[bool] = []
+    with CaptureClient(connect=[endpoint(service_port), endpoint(worker_port)]) as client:
+        raw = client.subscribe("capture/mock/*/depth/raw", buffer=256)
+        den = client.subscribe("capture/mock/*/depth/denoised", buffer=64)
+
+        def got_enough() -> bool:
+            while (m := raw.get(timeout=0)) is not None:
+                key = (m.meta["camera"], m.meta["frame"])
+                raw_meta[key] = m.meta
+                raw_zero[key] = m.image == 0
+                if len(raw_zero) > 400:
+                    raw_zero.pop(next(iter(raw_zero)))
+            while (m := den.get(timeout=0)) is not None:
+                den_meta.append(m.meta)
+                key = (m.meta["camera"], m.meta["frame"])
+                if key in raw_zero:
+                    den_zero_matches.append(bool(np.array_equal(m.image == 0, raw_zero[key])))
+            return len(den_meta) >= 8 and len(den_zero_matches) >= 2
+
+        assert wait_until(got_enough, 30, interval=0.02), worker.output[-2000:]
+    worker.stop()
+    service.stop()
+    assert worker.proc.returncode == 0 and "denoise worker stopped" in worker.output
+    matched = [m for m in den_meta if (m["camera"], m["frame"]) in raw_meta]
+    assert matched
+    assert all(den_zero_matches)  # zero exactly where the raw frame is zero
+    for m in matched:
+        twin = raw_meta[(m["camera"], m["frame"])]
+        assert (m["set"], m["t_sync_ns"]) == (twin["set"], twin["t_sync_ns"])
+        assert m["stage"] == "denoised" and m["model"].startswith("tiny@")

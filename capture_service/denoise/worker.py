@@ -1,0 +1,109 @@
+"""A stand-alone denoise worker: subscribes to a running service's raw depth over Zenoh and
+publishes the denoised topics, so denoising can run on another (GPU) host.
+
+Per camera only the newest raw frame waits; an older one still waiting is skipped (counted),
+so a slow worker never builds a backlog.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from capture_service.denoise.runtime import Denoiser
+from capture_service.transport.wire import (
+    WireFormatError,
+    decode_attachment,
+    decode_image,
+    encode_image,
+)
+
+log = logging.getLogger(__name__)
+
+
+class DenoiseWorker:
+    def __init__(self, session: zenoh.Session, denoiser: Denoiser, prefix: str = "capture", rig: str = "*") -> None:  # fmt: skip
+        self.session = session
+        self.denoiser = denoiser
+        self.prefix = prefix
+        self._cond = threading.Condition()
+        self._newest: dict[str, zenoh.Sample] = {}  # by raw key
+        self._stop = False
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self.received = 0
+        self.done = 0
+        self.skipped = 0
+        self.invalid = 0
+        self._sub = session.declare_subscriber(f"{prefix}/{rig}/*/depth/raw", self._on_sample)
+        self._thread = threading.Thread(target=self._run, name="denoise-worker", daemon=True)
+        self._thread.start()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self._cond:
+            key = str(sample.key_expr)
+            self.received += 1
+            if key in self._newest:
+                self.skipped += 1
+            self._newest[key] = sample
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._newest and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+                key = next(iter(self._newest))
+                sample = self._newest.pop(key)
+            try:
+                self._denoise(key, sample)
+            except (WireFormatError, ValueError) as exc:
+                self.invalid += 1
+                log.warning("%s: skipped a frame that cannot be denoised: %s", key, exc)
+
+    def _denoise(self, key: str, sample: zenoh.Sample) -> None:
+        if sample.attachment is None:
+            raise WireFormatError("no attachment")
+        meta = decode_attachment(sample.attachment.to_bytes())
+        depth = decode_image(sample.payload.to_bytes(), meta)
+        t0 = time.perf_counter()
+        denoised = self.denoiser.denoise(depth, float(meta["depth_scale"]))
+        t_ms = 1000 * (time.perf_counter() - t0)
+        out_key = key[: -len("/raw")] + "/denoised"
+        pub = self._publishers.get(out_key)
+        if pub is None:
+            pub = self._publishers[out_key] = self.session.declare_publisher(out_key)
+        out_meta = {k: v for k, v in meta.items() if k not in ("v", "format", "width", "height")}
+        out_meta.update(
+            stage="denoised",
+            model=self.denoiser.model_id,
+            t_denoise_ms=round(t_ms, 3),
+            t_pub_ns=time.time_ns(),
+        )
+        payload, attachment = encode_image(denoised, out_meta)
+        pub.put(payload, attachment=attachment)
+        self.done += 1
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "received": self.received,
+            "done": self.done,
+            "skipped": self.skipped,
+            "invalid": self.invalid,
+        }
+
+    def close(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        self._thread.join(10)
+        self._sub.undeclare()
+        for pub in self._publishers.values():
+            pub.undeclare()
+        log.info("denoise worker stopped: %s", json.dumps(self.stats()))
