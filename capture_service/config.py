@@ -102,6 +102,9 @@ class MockRigConfig(_Model):
 
 class DenoiserConfig(_Model):
     enabled: bool = Field(False, description="Denoise every set it can and publish depth/denoised.")
+    kind: Literal["onnx", "bilateral"] = Field(
+        "onnx", description="The network (onnx) or the classical bilateral filter."
+    )
     model: Path | None = Field(
         None, description="The .onnx model (its .json model card beside it)."
     )
@@ -114,8 +117,8 @@ class DenoiserConfig(_Model):
 
     @model_validator(mode="after")
     def _needs_model(self) -> DenoiserConfig:
-        if self.enabled and self.model is None:
-            raise ValueError("denoiser.enabled needs denoiser.model (a .onnx file)")
+        if self.enabled and self.kind == "onnx" and self.model is None:
+            raise ValueError("denoiser.enabled with kind onnx needs denoiser.model (a .onnx file)")
         return self
 
 

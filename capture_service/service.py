@@ -12,7 +12,9 @@ from typing import Any
 
 from capture_service import __version__
 from capture_service.config import ServiceConfig, dump_config
-from capture_service.denoise.stage import DenoiseStage
+from capture_service.denoise.baselines import BilateralDenoiser
+from capture_service.denoise.runtime import Denoiser
+from capture_service.denoise.stage import DenoiseStage, DepthDenoiser
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
@@ -89,16 +91,17 @@ class CaptureService:
 
     def start(self) -> None:
         sources = create_sources(self.config)
-        denoiser = None
-        if self.config.denoiser.enabled and self.config.denoiser.model is not None:
-            from capture_service.denoise.runtime import Denoiser
-
+        denoiser: DepthDenoiser | None = None
+        dcfg = self.config.denoiser
+        if dcfg.enabled and dcfg.kind == "bilateral":
+            denoiser = BilateralDenoiser()
+        elif dcfg.enabled and dcfg.model is not None:
             cam = self.config.cameras[0]
             denoiser = Denoiser(
-                self.config.denoiser.model,
-                providers=self.config.denoiser.providers,
+                dcfg.model,
+                providers=dcfg.providers,
                 # one thread each by default: inference then runs in the (niced) worker thread
-                threads=self.config.denoiser.threads or 1,
+                threads=dcfg.threads or 1,
                 warmup_shape=(cam.height, cam.width),
             )
         self.session = open_session(self._zenoh_conf)

@@ -14,16 +14,28 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-from capture_service.denoise.runtime import Denoiser
 from capture_service.frames import Frame, FrameSet
 
 log = logging.getLogger(__name__)
 
 WORKER_NICE = 10
+
+
+class DepthDenoiser(Protocol):
+    """What the stage needs of a denoiser: the network's runtime or a classical filter."""
+
+    model_id: str
+    providers: list[str]
+
+    def denoise(
+        self, depth: npt.NDArray[np.uint16], depth_scale: float
+    ) -> npt.NDArray[np.uint16]: ...
+
 
 PublishDenoised = Callable[[Frame, npt.NDArray[np.uint16], int, int, float], None]
 
@@ -64,7 +76,7 @@ class DenoiseStats:
 
 
 class DenoiseStage:
-    def __init__(self, denoiser: Denoiser, publish: PublishDenoised, workers: int = 1) -> None:
+    def __init__(self, denoiser: DepthDenoiser, publish: PublishDenoised, workers: int = 1) -> None:
         self.denoiser = denoiser
         self._publish = publish
         self._cond = threading.Condition()

@@ -1,0 +1,38 @@
+"""Classical denoisers on the mock rig's frames, measured against its clean depth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from capture_service.config import default_mock_config, parse_config
+from capture_service.denoise.baselines import BilateralDenoiser
+from capture_service.errors import ConfigError
+from capture_service.sources.mock.rig import MockRig
+
+
+def test_bilateral_keeps_holes_and_reduces_the_error_against_truth():
+    rig = MockRig(default_mock_config())
+    den = BilateralDenoiser()
+    raw_err, den_err = [], []
+    for j in (0, 10, 20):
+        shot = rig.cameras[1].capture(j)
+        out = den.denoise(shot.depth, 0.001)
+        assert out.dtype == np.uint16 and np.array_equal(out == 0, shot.depth == 0)
+        valid = (shot.depth > 0) & (shot.truth > 0)
+        truth = shot.truth[valid].astype(np.float64)
+        raw_err.append(np.abs(shot.depth[valid] - truth).mean())
+        den_err.append(np.abs(out[valid] - truth).mean())
+    assert np.mean(den_err) < 0.95 * np.mean(raw_err)
+
+
+def test_bilateral_rejects_bad_input():
+    with pytest.raises(ValueError, match="uint16"):
+        BilateralDenoiser().denoise(np.zeros((3, 3), np.float32), 0.001)  # type: ignore[arg-type]
+
+
+def test_denoiser_config_kinds():
+    ok = parse_config("cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true, kind: bilateral}\n")
+    assert ok.denoiser.kind == "bilateral"
+    with pytest.raises(ConfigError, match=r"needs denoiser\.model"):
+        parse_config("cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true}\n")
