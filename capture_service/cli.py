@@ -21,6 +21,9 @@ from capture_service.errors import UserError
 
 log = logging.getLogger("capture_service")
 
+# the model shipped in the source tree's models/ folder
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "mock_supervised.onnx"
+
 
 def _add_zenoh_flags(p: argparse.ArgumentParser, listen_default: str) -> None:
     g = p.add_argument_group("zenoh")
@@ -50,6 +53,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", type=Path, metavar="FILE", help="service config (YAML)")
     run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     run.add_argument("--truth", action="store_true", help="mock rig: also publish the clean depth")
+    run.add_argument(
+        "--denoise",
+        nargs="?",
+        const=DEFAULT_MODEL,
+        type=Path,
+        metavar="MODEL.onnx",
+        help=f"denoise with this model (default: {DEFAULT_MODEL.name} from models/)",
+    )
     _add_zenoh_flags(run, "default tcp/127.0.0.1:7447")
     run.set_defaults(handler=cmd_run)
 
@@ -78,6 +89,27 @@ def build_parser() -> argparse.ArgumentParser:
     denoise.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     _add_zenoh_flags(denoise, "none")
     denoise.set_defaults(handler=cmd_denoise)
+
+    train = sub.add_parser(
+        "train", help="train the denoiser, supervised on mock-rig frames (train extra)"
+    )
+    train.add_argument("-o", "--output", type=Path, required=True, metavar="CHECKPOINT.pt")
+    train.add_argument("--steps", type=int, default=1500)
+    train.add_argument("--batch", type=int, default=4)
+    train.add_argument("--crop", type=int, default=128, help="square crop size in pixels")
+    train.add_argument("--lr", type=float, default=1e-3)
+    train.add_argument("--ndf", type=int, default=8, help="network width (8 in the paper)")
+    train.set_defaults(handler=cmd_train)
+
+    evaluate = sub.add_parser(
+        "evaluate", help="error of raw, bilateral and a model against held-out mock truth"
+    )
+    evaluate.add_argument("model", type=Path, metavar="MODEL.onnx")
+    evaluate.add_argument("--frames", type=int, default=10, help="frames per camera")
+    evaluate.add_argument(
+        "--update-card", action="store_true", help="write the figures into the model card"
+    )
+    evaluate.set_defaults(handler=cmd_evaluate)
 
     export = sub.add_parser(
         "export", help="export a denoiser checkpoint to ONNX with its model card (train extra)"
@@ -140,6 +172,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     config = load_config(args.config) if args.config else default_mock_config()
     if args.truth:
         config.mock.truth = True
+    if args.denoise is not None:
+        config.denoiser.enabled, config.denoiser.kind = True, "onnx"
+        config.denoiser.model = args.denoise
     service = CaptureService(
         config, listen=args.listen, connect=args.connect, zenoh_config=args.zenoh_config
     )
@@ -243,6 +278,40 @@ def cmd_denoise(args: argparse.Namespace) -> int:
     finally:
         worker.close()
         session.close()
+    return 0
+
+
+def _training() -> Any:
+    try:
+        from capture_service.training import supervised
+    except ImportError as exc:
+        raise UserError(
+            f"this command needs the train extra ({exc.name} is missing): "
+            "pip install 'capture-service[train]'"
+        ) from None
+    return supervised
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    supervised = _training()
+    settings = supervised.TrainSettings(
+        steps=args.steps, batch=args.batch, crop=args.crop, lr=args.lr, ndf=args.ndf
+    )
+    training = supervised.train(args.output, settings)
+    print(f"wrote {args.output}: {training['steps']} steps in {training['wall_time_s']} s")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from capture_service.denoise.evaluation import evaluate
+
+    metrics = evaluate(args.model, frames_per_camera=args.frames)
+    print(json.dumps(metrics, indent=2))
+    if args.update_card:
+        card_path = args.model.with_suffix(".json")
+        card = json.loads(card_path.read_text())
+        card["metrics"] = metrics
+        card_path.write_text(json.dumps(card, indent=2) + "\n")
     return 0
 
 

@@ -32,7 +32,9 @@ def test_bilateral_rejects_bad_input():
 
 
 def test_denoiser_config_kinds():
-    ok = parse_config("cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true, kind: bilateral}\n")
+    ok = parse_config(
+        "cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true, kind: bilateral}\n"
+    )
     assert ok.denoiser.kind == "bilateral"
     with pytest.raises(ConfigError, match=r"needs denoiser\.model"):
         parse_config("cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true}\n")

@@ -103,3 +103,22 @@ def test_the_runtime_never_imports_torch(model_path):
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+
+
+def test_train_export_evaluate_round_trip(tmp_path, capsys):
+    ckpt, onnx_path = tmp_path / "t.pt", tmp_path / "t.onnx"
+    assert (
+        main(
+            ["train", "-o", str(ckpt), "--steps", "3", "--batch", "2", "--crop", "64", "--ndf", "2"]
+        )
+        == 0
+    )
+    assert main(["export", str(ckpt), "-o", str(onnx_path)]) == 0
+    card = json.loads(onnx_path.with_suffix(".json").read_text())
+    assert card["training"]["steps"] == 3 and card["training"]["kind"].startswith("supervised")
+    capsys.readouterr()
+    assert main(["evaluate", str(onnx_path), "--frames", "1", "--update-card"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert set(metrics) >= {"raw", "bilateral", "model", "pixels", "held_out"}
+    assert metrics["pixels"] > 100_000 and metrics["raw"]["mae_mm"] > 0
+    assert json.loads(onnx_path.with_suffix(".json").read_text())["metrics"] == metrics

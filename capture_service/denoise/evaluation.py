@@ -1,0 +1,54 @@
+"""Denoising quality on held-out mock-rig frames, against the mock's clean depth (torch-free)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from capture_service.config import default_mock_config
+from capture_service.denoise.baselines import BilateralDenoiser
+from capture_service.denoise.runtime import Denoiser
+from capture_service.denoise.stage import DepthDenoiser
+from capture_service.sources.mock.rig import MockRig
+
+HELD_OUT_SEED = 7  # another world: balloons, person and noise no training run has seen
+
+
+def mock_rig(seed: int) -> MockRig:
+    config = default_mock_config()
+    config.mock.seed = seed
+    return MockRig(config)
+
+
+def evaluate(model_path: Path, frames_per_camera: int = 10) -> dict[str, Any]:
+    """MAE / RMSE (mm) of raw, bilateral and the model against the clean depth, over pixels
+    valid in the raw frame and the truth, on held-out mock frames (another seed)."""
+    denoisers: dict[str, DepthDenoiser] = {
+        "bilateral": BilateralDenoiser(),
+        "model": Denoiser(model_path),
+    }
+    rig = mock_rig(HELD_OUT_SEED)
+    sums = {k: [0.0, 0.0] for k in ("raw", *denoisers)}
+    pixels = 0
+    for cam in rig.cameras:
+        for j in range(0, 30 * frames_per_camera, 30):
+            shot = cam.capture(j)
+            valid = (shot.depth > 0) & (shot.truth > 0)
+            truth = shot.truth[valid].astype(np.float64)
+            estimates = {"raw": shot.depth}
+            estimates.update({k: d.denoise(shot.depth, 0.001) for k, d in denoisers.items()})
+            for k, est in estimates.items():
+                diff = est[valid].astype(np.float64) - truth
+                sums[k][0] += float(np.abs(diff).sum())
+                sums[k][1] += float(np.square(diff).sum())
+            pixels += int(valid.sum())
+    return {
+        "held_out": f"mock rig seed {HELD_OUT_SEED}, 4 cameras x {frames_per_camera} frames, 640x360",
+        "pixels": pixels,
+        **{
+            k: {"mae_mm": round(a / pixels, 2), "rmse_mm": round(float(np.sqrt(b / pixels)), 2)}
+            for k, (a, b) in sums.items()
+        },
+    }
