@@ -1,0 +1,129 @@
+"""Denoiser speed: median and p90 latency per frame at 640x360 and 1280x720.
+
+Configurations, all on the same exported model and the same sparse depth (60 % invalid):
+- torch eager (fp32), the reference;
+- onnxruntime CPU with default session options (the baseline of the ratios);
+- onnxruntime CPU, all graph optimisations, 2 intra-op threads, sequential execution;
+- torch bf16 autocast + channels-last (uses AMX where the CPU has it).
+Also the fraction of the CPU's FP32 peak: 2 cores x 2 FMA x 16 lanes x 2 FLOP x clock.
+
+    python benchmarks/denoise.py --model models/mock_supervised.onnx --checkpoint ckpt.pt \\
+        --out benchmarks/results/denoise.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import onnxruntime as ort
+import torch
+
+from capture_service.training.export import load_checkpoint
+from capture_service.training.network import count_macs
+
+
+def cpu_peak_gflops() -> float:
+    mhz = 0.0
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("cpu MHz"):
+                    mhz = max(mhz, float(line.split(":")[1]))
+    except OSError:
+        pass
+    return (os.cpu_count() or 1) * 2 * 16 * 2 * (mhz or 2100.0) / 1000.0
+
+
+def timed(fn: Any, repeats: int) -> dict[str, float]:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return {
+        "median_ms": 1000 * float(np.median(times)),
+        "p90_ms": 1000 * float(np.percentile(times, 90)),
+    }
+
+
+def bench(net: Any, model: Path, w: int, h: int, repeats: int, peak: float) -> dict[str, Any]:
+    rng = np.random.default_rng(0)
+    depth = (rng.random((1, 1, h, w)) * 4 + 0.5).astype(np.float32)
+    mask = (rng.random((1, 1, h, w)) > 0.6).astype(np.float32)
+    depth *= mask
+    feeds = {"depth": depth, "mask": mask}
+    gmac = count_macs(net.net, h, w) / 1e9
+    results: dict[str, dict[str, float]] = {}
+    d_t, m_t = torch.from_numpy(depth), torch.from_numpy(mask)
+    with torch.inference_mode():
+        results["torch eager fp32"] = timed(lambda: net(d_t, m_t), repeats)
+    default = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    results["onnxruntime default"] = timed(lambda: default.run(None, feeds), repeats)
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.intra_op_num_threads = os.cpu_count() or 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    tuned = ort.InferenceSession(str(model), sess_options=opts, providers=["CPUExecutionProvider"])
+    results["onnxruntime all optimisations"] = timed(lambda: tuned.run(None, feeds), repeats)
+    net_cl = net.to(memory_format=torch.channels_last)
+    d_cl, m_cl = (
+        d_t.to(memory_format=torch.channels_last),
+        m_t.to(memory_format=torch.channels_last),
+    )
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        results["torch bf16 channels-last"] = timed(lambda: net_cl(d_cl, m_cl), repeats)
+    net.to(memory_format=torch.contiguous_format)
+    base = results["onnxruntime default"]["median_ms"]
+    for r in results.values():
+        r["ratio_to_ort_default"] = r["median_ms"] / base
+        r["fraction_of_fp32_peak"] = (2 * gmac / (r["median_ms"] / 1000)) / peak
+    return {"size": f"{w}x{h}", "gmac": gmac, "results": results}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--model", type=Path, required=True)
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--sizes", default="640x360,1280x720")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    torch.set_num_threads(os.cpu_count() or 1)
+    net, _ = load_checkpoint(args.checkpoint)
+    peak = cpu_peak_gflops()
+    rows = []
+    for size in args.sizes.split(","):
+        w, h = (int(v) for v in size.split("x"))
+        row = bench(net, args.model, w, h, args.repeats, peak)
+        rows.append(row)
+        print(json.dumps(row, indent=2), flush=True)
+    out = {
+        "benchmark": "denoise",
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, CPU",
+        "cpu_fp32_peak_gflops": peak,
+        "onnxruntime": ort.__version__,
+        "torch": torch.__version__,
+        "repeats": args.repeats,
+        "rows": rows,
+    }
+    if args.out:
+        args.out.write_text(json.dumps(out, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
