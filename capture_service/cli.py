@@ -99,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--crop", type=int, default=128, help="square crop size in pixels")
     train.add_argument("--lr", type=float, default=1e-3)
     train.add_argument("--ndf", type=int, default=8, help="network width (8 in the paper)")
+    train.add_argument("--init", type=Path, metavar="CHECKPOINT.pt", help="continue from here")
     train.set_defaults(handler=cmd_train)
 
     evaluate = sub.add_parser(
@@ -295,7 +296,7 @@ def _training() -> Any:
 def cmd_train(args: argparse.Namespace) -> int:
     supervised = _training()
     settings = supervised.TrainSettings(
-        steps=args.steps, batch=args.batch, crop=args.crop, lr=args.lr, ndf=args.ndf
+        steps=args.steps, batch=args.batch, crop=args.crop, lr=args.lr, ndf=args.ndf, init=args.init
     )
     training = supervised.train(args.output, settings)
     print(f"wrote {args.output}: {training['steps']} steps in {training['wall_time_s']} s")

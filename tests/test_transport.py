@@ -78,8 +78,9 @@ def rig_session():
     settings = ZenohConfig(listen=[endpoint(port)])
     session = open_session(build_config(settings))
     infos = [camera_info("a"), camera_info("b")]
+    # block rather than drop under load: the ring buffer's drops are what these tests count
     pub = RigPublisher(
-        session, Keys("capture", "test"), infos, truth=False,
+        session, Keys("capture", "test"), infos, truth=False, congestion="block",
         status_provider=lambda: {"ok": True}, config_provider=lambda: {"rig": "test"},
     )  # fmt: skip
     yield pub, port
@@ -95,7 +96,7 @@ def test_client_receives_published_frames_with_metadata(rig_session):
         sets = client.subscribe("capture/test/frameset")
         frames = [make_frame("a", 7, rng), make_frame("b", 9, rng)]
         fs = FrameSet(3, 123, {f.camera: f for f in frames})
-        assert wait_until(lambda: pub_and_check(pub, fs, stream), 10)
+        assert wait_until(lambda: pub_and_check(pub, fs, stream, sets), 10)
         got = {}
         while (msg := stream.get(timeout=1.0)) is not None and len(got) < 2:
             assert isinstance(msg, ImageMessage)
@@ -118,13 +119,13 @@ def test_client_receives_published_frames_with_metadata(rig_session):
         assert client.query("capture/test/@control/config") == [{"rig": "test"}]
 
 
-def pub_and_check(pub: RigPublisher, fs: FrameSet, stream) -> bool:
-    """Publish until the subscription is matched (Zenoh routes are set up asynchronously)."""
+def pub_and_check(pub: RigPublisher, fs: FrameSet, stream, sets) -> bool:
+    """Publish until both subscriptions are matched (Zenoh sets routes up asynchronously)."""
     for frame in fs.frames.values():
         pub.publish_frame(frame, fs.set_id, fs.t_sync_ns)
     pub.publish_frameset(fs)
     time.sleep(0.1)
-    return bool(stream.received >= 2)
+    return bool(stream.received >= 2 and sets.received >= 1)
 
 
 def test_slow_consumer_drops_oldest_and_never_blocks_the_publisher(rig_session):

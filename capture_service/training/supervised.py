@@ -19,7 +19,7 @@ import torch
 
 from capture_service.denoise.evaluation import mock_rig
 from capture_service.sources.mock.rig import MockRig
-from capture_service.training.export import save_checkpoint
+from capture_service.training.export import load_checkpoint, save_checkpoint
 from capture_service.training.network import DenoiserNet
 
 log = logging.getLogger(__name__)
@@ -37,6 +37,7 @@ class TrainSettings:
     ndf: int = 8
     threads: int = 2
     seed: int = 0
+    init: Path | None = None  # continue from this checkpoint
 
 
 def _rigs(seeds: tuple[int, ...]) -> list[MockRig]:
@@ -65,7 +66,13 @@ def train(out: Path, s: TrainSettings) -> dict[str, Any]:
     torch.set_num_threads(s.threads)
     rng = np.random.default_rng(s.seed)
     rigs = _rigs(TRAIN_SEEDS)
-    model = DenoiserNet(s.ndf)
+    previous: dict[str, Any] | None = None
+    if s.init is not None:
+        model, ckpt = load_checkpoint(s.init)
+        model.train()
+        previous = ckpt["training"]
+    else:
+        model = DenoiserNet(s.ndf)
     opt = torch.optim.Adam(model.parameters(), lr=s.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=s.steps)
     started = time.perf_counter()
@@ -100,5 +107,13 @@ def train(out: Path, s: TrainSettings) -> dict[str, Any]:
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, CPU, torch {torch.__version__}",
         "final_loss_m": round(float(np.mean(losses[-50:])), 5),
     }
+    if previous is not None:
+        training["continued_from"] = previous
+        training["total_steps"] = (
+            int(previous.get("total_steps", previous.get("steps", 0))) + s.steps
+        )
+        training["total_wall_time_s"] = round(
+            float(previous.get("total_wall_time_s", previous.get("wall_time_s", 0.0))) + wall, 1
+        )
     save_checkpoint(model.eval(), out, training=training, depth_clip_m=DEPTH_CLIP_M)
     return training
