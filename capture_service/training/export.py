@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
@@ -12,6 +11,7 @@ from typing import Any
 
 import torch
 
+from capture_service.denoise.runtime import file_sha256
 from capture_service.errors import UserError
 from capture_service.training.network import DenoiserNet, count_macs, count_parameters
 
@@ -46,14 +46,6 @@ def load_checkpoint(path: Path) -> tuple[DenoiserNet, dict[str, Any]]:
     model = DenoiserNet(int(ckpt["ndf"]))
     model.load_state_dict(ckpt["state_dict"])
     return model.eval(), ckpt
-
-
-def sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def export_onnx(
@@ -93,7 +85,7 @@ def export_onnx(
             "file": out.name,
             "opset": OPSET,
             "bytes": out.stat().st_size,
-            "sha256": sha256(out),
+            "sha256": file_sha256(out),
         },
         "exported": {
             "date": time.strftime("%Y-%m-%d"),
