@@ -51,6 +51,7 @@ def test_a_slow_denoiser_skips_old_sets_and_never_queues(tiny_model):
     assert all(len([1 for s, _ in done if s == k]) == 2 for k in sets_done)  # whole sets
 
 
+@pytest.mark.slow
 def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, service_process):
     client_port, service_port = free_port(), free_port()
     cfg = tmp_path / "rig.yaml"
@@ -101,6 +102,7 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, servi
     json.dumps(statuses[-1])  # plain JSON all the way down
 
 
+@pytest.mark.slow
 def test_stand_alone_worker_denoises_a_running_service(tiny_model, service_process):
     from conftest import wait_until
 
