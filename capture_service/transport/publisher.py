@@ -103,13 +103,9 @@ class RigPublisher:
         self._infos[info.name] = info.to_json(connected=connected)
         self._info[info.name].put(_json(self._infos[info.name]))
 
-    def set_connected(self, camera: str, connected: bool) -> None:
-        self._infos[camera]["connected"] = connected
-        self._info[camera].put(_json(self._infos[camera]))
-
-    def publish_frame(self, frame: Frame, set_id: int, t_sync_ns: int) -> int:
-        """Publish one camera's raw depth and IR (and truth). Returns t_pub_ns."""
-        base = {
+    def _frame_meta(self, frame: Frame, set_id: int, t_sync_ns: int) -> dict[str, Any]:
+        """The attachment keys every copy of a frame shares (raw, IR, truth, denoised)."""
+        return {
             "rig": self._rig,
             "camera": frame.camera,
             "serial": frame.serial,
@@ -119,6 +115,10 @@ class RigPublisher:
             "t_sync_ns": t_sync_ns,
             "t_host_ns": frame.t_host_ns,
         }
+
+    def publish_frame(self, frame: Frame, set_id: int, t_sync_ns: int) -> int:
+        """Publish one camera's raw depth and IR (and truth). Returns t_pub_ns."""
+        base = self._frame_meta(frame, set_id, t_sync_ns)
         t_pub = time.time_ns()
         depth_meta = dict(
             base, stream="depth", stage="raw", depth_scale=frame.depth_scale, t_pub_ns=t_pub
@@ -145,22 +145,15 @@ class RigPublisher:
         self, frame: Frame, depth: Any, set_id: int, t_sync_ns: int, model: str, t_denoise_ms: float
     ) -> None:
         """The denoised copy of a raw frame: same set, frame and t_sync_ns, plus the model."""
-        meta = {
-            "rig": self._rig,
-            "camera": frame.camera,
-            "serial": frame.serial,
-            "stream": "depth",
-            "stage": "denoised",
-            "depth_scale": frame.depth_scale,
-            "set": set_id,
-            "frame": frame.frame_number,
-            "t_device_ns": frame.t_device_ns,
-            "t_sync_ns": t_sync_ns,
-            "t_host_ns": frame.t_host_ns,
-            "model": model,
-            "t_denoise_ms": round(t_denoise_ms, 3),
-            "t_pub_ns": time.time_ns(),
-        }
+        meta = dict(
+            self._frame_meta(frame, set_id, t_sync_ns),
+            stream="depth",
+            stage="denoised",
+            depth_scale=frame.depth_scale,
+            model=model,
+            t_denoise_ms=round(t_denoise_ms, 3),
+            t_pub_ns=time.time_ns(),
+        )
         payload, attachment = encode_image(depth, meta)
         self._denoised[frame.camera].put(payload, attachment=attachment)
 
