@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import os
@@ -282,19 +283,19 @@ def cmd_denoise(args: argparse.Namespace) -> int:
     return 0
 
 
-def _training() -> Any:
+def _train_extra(module: str) -> Any:
+    """Import a torch-side module, or say plainly which extra the command needs."""
     try:
-        from capture_service.training import supervised
+        return importlib.import_module(module)
     except ImportError as exc:
         raise UserError(
             f"this command needs the train extra ({exc.name} is missing): "
             "pip install 'capture-service[train]'"
         ) from None
-    return supervised
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    supervised = _training()
+    supervised = _train_extra("capture_service.training.supervised")
     settings = supervised.TrainSettings(
         steps=args.steps, batch=args.batch, crop=args.crop, lr=args.lr, ndf=args.ndf, init=args.init
     )
@@ -317,13 +318,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    try:
-        from capture_service.training.export import export_onnx
-    except ImportError as exc:
-        raise UserError(
-            f"export needs the train extra ({exc.name} is missing): pip install 'capture-service[train]'"
-        ) from None
-    card = export_onnx(args.checkpoint, args.output)
+    card = _train_extra("capture_service.training.export").export_onnx(args.checkpoint, args.output)
     print(
         f"wrote {args.output} ({card['onnx']['bytes']} bytes, sha256 {card['onnx']['sha256'][:12]}…)"
         f" and {args.output.with_suffix('.json')}"
