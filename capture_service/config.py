@@ -76,6 +76,47 @@ class MockCameraConfig(_Model):
     )
 
 
+# (width, height, fps) of the D415's depth + infrared modes this service supports
+REALSENSE_MODES: tuple[tuple[int, int, int], ...] = (
+    (640, 360, 30),
+    (1280, 720, 30),
+    (848, 480, 30),
+    (848, 480, 60),
+    (848, 480, 90),
+)
+
+
+class RealSenseCameraConfig(_Model):
+    """Device settings of one RealSense camera (backend realsense or realsense-playback)."""
+
+    advanced_json: Path | None = Field(
+        None,
+        description="Advanced-mode JSON (as saved by the RealSense Viewer), applied instead of "
+        "the preset.",
+    )
+    emitter: bool = Field(True, description="Turn the IR dot projector on.")
+    depth_units: float = Field(
+        0.001, gt=0, le=0.01, description="Metres per z16 depth unit (0.001 = millimetres)."
+    )
+    global_time: bool = Field(
+        True, description="Let librealsense map hardware timestamps to the host clock."
+    )
+    frame_timeout_s: float = Field(
+        1.0, gt=0, description="No frame for this long marks the camera disconnected."
+    )
+    open_attempts: int = Field(
+        3,
+        ge=1,
+        le=10,
+        description="Tries to open a present camera; a hardware reset before the last.",
+    )
+    file: Path | None = Field(None, description="realsense-playback: the recording (.db3) to play.")
+    realtime: bool = Field(
+        True, description="realsense-playback: play at the recorded pace (false: as fast as read)."
+    )
+    loop: bool = Field(False, description="realsense-playback: start again at the end.")
+
+
 class CameraConfig(_Model):
     name: str = Field(pattern=KEY_CHUNK, description="Name used in topics and the viewer.")
     serial: str = Field(min_length=1, description="Device serial number.")
@@ -90,14 +131,28 @@ class CameraConfig(_Model):
         "high_accuracy", description="D415 visual preset."
     )
     mock: MockCameraConfig = Field(default_factory=MockCameraConfig)
+    realsense: RealSenseCameraConfig = Field(default_factory=RealSenseCameraConfig)
+
+    @model_validator(mode="after")
+    def _check_backend(self) -> CameraConfig:
+        mode = (self.width, self.height, self.fps)
+        if self.backend == "realsense" and mode not in REALSENSE_MODES:
+            allowed = ", ".join(f"{w}x{h}@{f}" for w, h, f in REALSENSE_MODES)
+            raise ValueError(
+                f"camera {self.name}: {self.width}x{self.height}@{self.fps} is not a supported "
+                f"D415 depth mode; use one of {allowed}"
+            )
+        if self.backend == "realsense-playback" and self.realsense.file is None:
+            raise ValueError(
+                f"camera {self.name}: backend realsense-playback needs realsense.file "
+                "(a .db3 recording)"
+            )
+        return self
 
 
 class MockRigConfig(_Model):
     seed: int = Field(0, description="Seeds the scene, noise and timing: equal seeds, equal runs.")
     truth: bool = Field(False, description="Also publish the clean depth as depth/truth.")
-    calibration: Path | None = Field(
-        None, description="Rig calibration YAML; the built-in H-frame rig when unset."
-    )
 
 
 class DenoiserConfig(_Model):
@@ -138,6 +193,11 @@ class ServiceConfig(_Model):
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     sync: SyncConfig = Field(default_factory=SyncConfig)
     cameras: list[CameraConfig] = Field(min_length=1)
+    calibration: Path | None = Field(
+        None,
+        description="Rig calibration YAML: camera-to-rig poses by camera name (the mock rig also "
+        "takes its intrinsics from it). The built-in H-frame rig when unset.",
+    )
     mock: MockRigConfig = Field(default_factory=MockRigConfig)
     denoiser: DenoiserConfig = Field(default_factory=DenoiserConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
@@ -154,6 +214,8 @@ class ServiceConfig(_Model):
                 if value in seen:
                     raise ValueError(f"two cameras share the {attr} {value!r}; each needs its own")
                 seen.add(value)
+        if len({c.backend == "mock" for c in self.cameras}) > 1:
+            raise ValueError("mock cameras cannot be mixed with other backends in one rig")
         masters = [c.name for c in self.cameras if c.sync_role == "master"]
         if len(masters) > 1:
             raise ValueError(f"more than one sync master ({', '.join(masters)}); keep one")
@@ -241,7 +303,10 @@ def _resolve_paths(config: ServiceConfig, base_dir: Path) -> None:
         return p if p is None or p.is_absolute() else base_dir / p
 
     config.zenoh.config_file = fix(config.zenoh.config_file)
-    config.mock.calibration = fix(config.mock.calibration)
+    config.calibration = fix(config.calibration)
+    for cam in config.cameras:
+        cam.realsense.advanced_json = fix(cam.realsense.advanced_json)
+        cam.realsense.file = fix(cam.realsense.file)
     config.denoiser.model = fix(config.denoiser.model)
 
 

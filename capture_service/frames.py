@@ -71,6 +71,7 @@ class CameraInfo:
     firmware: str
     backend: Backend
     device_name: str = "Intel RealSense D415"
+    usb_type: str = ""  # USB descriptor of the link ("3.2"), empty when not on USB
 
     def to_json(self, connected: bool = True) -> dict[str, Any]:
         return {
@@ -86,6 +87,7 @@ class CameraInfo:
             "sync_role": self.sync_role,
             "firmware": self.firmware,
             "backend": self.backend,
+            "usb_type": self.usb_type,
             "connected": connected,
         }
 

@@ -18,9 +18,9 @@ cameras:
   - {name: cam1, serial: MOCK00000001, backend: mock, width: 640, height: 360, fps: 30, sync_role: slave, preset: high_accuracy}
   - {name: cam2, serial: MOCK00000002, backend: mock, width: 640, height: 360, fps: 30, sync_role: slave, preset: high_accuracy}
   - {name: cam3, serial: MOCK00000003, backend: mock, width: 640, height: 360, fps: 30, sync_role: slave, preset: high_accuracy}
+calibration: null      # the built-in H-frame calibration
 mock:
   seed: 0
   truth: false
-  calibration: null    # the built-in H-frame calibration
 stats_interval_s: 5
 status_interval_s: 1

@@ -21,7 +21,7 @@ def test_deploy_mock_rig_is_the_built_in_default():
 def test_every_example_config_loads(name):
     config = load_config(DEPLOY / name)
     assert config.cameras
-    calib = load_rig_calibration(config.mock.calibration)
+    calib = load_rig_calibration(config.calibration)
     for cam in config.cameras:
         calib.camera(cam.name)
 
@@ -84,8 +84,8 @@ def test_rig_level_rules_are_checked():
 
 def test_relative_paths_resolve_against_the_config_folder(tmp_path):
     path = tmp_path / "rig.yaml"
-    path.write_text("cameras: [{name: cam0, serial: '1'}]\nmock: {calibration: calib/rig.yaml}\n")
-    assert load_config(path).mock.calibration == tmp_path / "calib" / "rig.yaml"
+    path.write_text("cameras: [{name: cam0, serial: '1'}]\ncalibration: calib/rig.yaml\n")
+    assert load_config(path).calibration == tmp_path / "calib" / "rig.yaml"
 
 
 def test_missing_calibration_camera_names_the_fix():

@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 MAX_DRIFT = 500e-6
 
-CameraState = Literal["connecting", "streaming", "disconnected", "stopped"]
+CameraState = Literal["connecting", "streaming", "disconnected", "finished", "stopped"]
 
 
 class DeviceUnavailable(Exception):
@@ -32,8 +32,15 @@ class DeviceLost(Exception):
     """The device went away while streaming, or stopped delivering frames."""
 
 
+class SourceFinished(Exception):
+    """A recording has played to its end: the camera has nothing more to give."""
+
+
 class CameraSource(ABC):
     """One camera. `connect` and `disconnect` may be called again after a loss."""
+
+    # no frame for this long means the device is lost
+    frame_timeout_s: float = 1.0
 
     def __init__(self, name: str) -> None:
         self.name = name
@@ -49,6 +56,10 @@ class CameraSource(ABC):
     @abstractmethod
     def disconnect(self) -> None:
         """Stop streaming and release the device. Safe to call when not connected."""
+
+    def wait_before_retry(self, delay_s: float, stop: threading.Event) -> None:
+        """Pause between connection attempts; a backend may end it early when devices change."""
+        stop.wait(delay_s)
 
     def interrupt(self) -> None:  # noqa: B027 - optional hook
         """Wake a blocked `read` or `connect` so the reader thread can stop promptly."""
@@ -101,14 +112,14 @@ class CameraReader:
         source: CameraSource,
         on_frame: Callable[[Frame], None],
         on_state: Callable[[str, CameraState, CameraInfo | None], None] | None = None,
-        frame_timeout_s: float = 1.0,
+        frame_timeout_s: float | None = None,
         retry_initial_s: float = 0.1,
         retry_max_s: float = 2.0,
     ) -> None:
         self.source = source
         self._on_frame = on_frame
         self._on_state = on_state
-        self._frame_timeout_s = frame_timeout_s
+        self._frame_timeout_s = frame_timeout_s or source.frame_timeout_s
         self._retry_initial_s = retry_initial_s
         self._retry_max_s = retry_max_s
         self._stop = threading.Event()
@@ -153,7 +164,7 @@ class CameraReader:
                 self.info = self.source.connect()
             except DeviceUnavailable as exc:
                 log.debug("%s: not available (%s); retrying in %.2f s", name, exc, delay)
-                self._stop.wait(delay)
+                self.source.wait_before_retry(delay, self._stop)
                 delay = min(delay * 2, self._retry_max_s)
                 continue
             if not first:
@@ -166,6 +177,10 @@ class CameraReader:
                 while not self._stop.is_set():
                     frame = self.source.read(self._frame_timeout_s)
                     self._on_frame(frame)
+            except SourceFinished as exc:
+                log.info("%s: %s", name, exc)
+                self._set_state("finished")
+                return
             except DeviceLost as exc:
                 if not self._stop.is_set():
                     log.warning("%s: disconnected (%s); will reconnect", name, exc)

@@ -58,7 +58,7 @@ class MockRig:
     def __init__(self, config: ServiceConfig) -> None:
         self.config = config
         self.seed = config.mock.seed
-        self.calibration = load_rig_calibration(config.mock.calibration)
+        self.calibration = load_rig_calibration(config.calibration)
         self.scene = Scene(self.seed)
         self.period_ns = 1e9 / config.fps
         self._render_cond = threading.Condition()

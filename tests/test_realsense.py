@@ -1,0 +1,287 @@
+"""The RealSense backend driven through librealsense software devices and recordings."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from capture_service.config import CameraConfig, ServiceConfig, parse_config
+from capture_service.errors import DeviceError, UserError
+from capture_service.frames import Frame, FrameSet
+from capture_service.sources import CameraReader, create_sources
+from capture_service.sources.realsense.camera import RealSenseCamera
+from capture_service.sources.realsense.devices import describe
+from capture_service.sources.realsense.sdk import load_sdk
+from capture_service.sync import SyncAssembler
+from tests.conftest import wait_until
+from tests.realsense_fakes import FakeD415, FakeDirectory, FakeRig, depth_pattern, ir_pattern
+
+SERIALS = ["817612070001", "817612070002", "817612070003", "817612070004"]
+
+
+def rig_config(
+    n: int = 4, timeout_s: float = 0.3, attempts: int = 3, **camera: object
+) -> ServiceConfig:
+    cams = [
+        CameraConfig(
+            name=f"cam{i}",
+            serial=SERIALS[i],
+            backend="realsense",
+            sync_role="master" if i == 0 else "slave",
+            realsense={"frame_timeout_s": timeout_s, "open_attempts": attempts},
+            **camera,
+        )
+        for i in range(n)
+    ]
+    return ServiceConfig(cameras=cams)
+
+
+@pytest.fixture
+def fakes():
+    made = [FakeD415(s, clock_offset_ms=1e5 * (i + 1)) for i, s in enumerate(SERIALS)]
+    yield made
+    for fake in made:
+        fake.close()
+
+
+class Collect:
+    def __init__(self) -> None:
+        self.sets: list[FrameSet] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, s: FrameSet) -> None:
+        with self.lock:
+            self.sets.append(s)
+
+    def complete(self) -> list[FrameSet]:
+        with self.lock:
+            return [s for s in self.sets if s.complete]
+
+
+def test_sdk_loads_with_the_bundled_libusb():
+    rs = load_sdk()
+    assert rs.__version__.startswith("2.")
+    # no camera on a build machine: the SDK answers with an empty list
+    assert isinstance(len(rs.context().query_devices()), int)
+
+
+def test_injected_frames_arrive_intact_in_framesets(fakes):
+    config = rig_config()
+    directory = FakeDirectory(fakes)
+    sources = create_sources(config, directory)
+    collect = Collect()
+    assembler = SyncAssembler(
+        [c.name for c in config.cameras], config.tolerance_ns(), config.deadline_ns(), collect
+    )
+    readers = [CameraReader(s, assembler.push) for s in sources]
+    rig = FakeRig(fakes)
+    for r in readers:
+        r.start()
+    rig.start()
+    try:
+        assert wait_until(lambda: len(collect.complete()) >= 60, 15), collect.sets[-3:]
+    finally:
+        rig.close()
+        for r in readers:
+            r.request_stop()
+        for r in readers:
+            r.stop()
+    # the sync option was set before streaming began: master 1, slaves 2; high accuracy preset
+    assert [f.sync_mode_at_first_frame for f in fakes] == [1, 2, 2, 2]
+    assert all(f.preset_at_first_frame == 3 for f in fakes)
+    for s in collect.complete()[2:]:
+        numbers = {f.frame_number for f in s.frames.values()}
+        assert len(numbers) == 1, "the captures of one trigger share a set"
+        for i, fake in enumerate(fakes):
+            frame = s.frames[f"cam{i}"]
+            n = frame.frame_number
+            np.testing.assert_array_equal(frame.depth, depth_pattern(fake.serial, n, 640, 360))
+            np.testing.assert_array_equal(frame.ir, ir_pattern(fake.serial, n, 640, 360))
+            # the sensor timestamp metadata, in the camera's own clock
+            assert frame.t_device_ns == round(fake.t_ms(n) * 1000) * 1000
+            assert frame.depth_scale == pytest.approx(0.001)
+        assert s.skew_ns < 5_000_000  # four different device clocks, aligned to the host
+
+
+def test_camera_info_comes_from_the_device(fakes):
+    camera = create_sources(rig_config(1), FakeDirectory(fakes[:1]))[0]
+    info = camera.info  # type: ignore[attr-defined]
+    assert (info.serial, info.width, info.height, info.fps) == (SERIALS[0], 640, 360, 30)
+    assert info.intrinsics.fx == pytest.approx(0.7375 * 640)
+    assert info.intrinsics.cx == pytest.approx(319.5)
+    assert (info.firmware, info.usb_type, info.backend) == ("5.16.0.1", "3.2", "realsense")
+    assert info.device_name == "Intel RealSense D415"
+    # the reference rig's nominal pose for cam0
+    assert info.T_rig_camera[2, 3] == pytest.approx(1.9)
+
+
+def test_other_modes_stream_where_the_device_lists_them(fakes):
+    fake = FakeD415(SERIALS[0], width=848, height=480, fps=60)
+    try:
+        config = rig_config(1, width=848, height=480, fps=60)
+        camera = create_sources(config, FakeDirectory([fake]))[0]
+        fake.start()
+        camera.connect()
+        frame = camera.read(1.0)
+        assert frame.depth.shape == (480, 848)
+        np.testing.assert_array_equal(
+            frame.depth, depth_pattern(fake.serial, frame.frame_number, 848, 480)
+        )
+        camera.disconnect()
+    finally:
+        fake.close()
+
+
+def test_unknown_serial_names_the_serials_found(fakes):
+    config = rig_config(1)
+    config.cameras[0].serial = "000000000000"
+    with pytest.raises(DeviceError, match=r"serial 000000000000.*attached: 8176120700"):
+        create_sources(config, FakeDirectory(fakes))
+    with pytest.raises(DeviceError, match=r"attached: none"):
+        create_sources(config, FakeDirectory([]))
+
+
+def test_a_mode_the_device_lacks_lists_what_it_offers(caplog):
+    from tests.realsense_fakes import USB2_MODES
+
+    fake = FakeD415(SERIALS[0], usb="2.1", modes=USB2_MODES)
+    with caplog.at_level(logging.WARNING), pytest.raises(DeviceError) as err:
+        create_sources(rig_config(1), FakeDirectory([fake]))
+    assert "640x360@30" in str(err.value) and "it offers: 640x360@6, 640x360@15" in str(err.value)
+    # and the USB 2 link is called out loudly, with what it allows
+    assert any("USB 2.1 link" in r.message and "848x480@15" in r.message for r in caplog.records)
+
+
+def test_unsupported_mode_is_a_config_error():
+    with pytest.raises(UserError, match=r"1920x1080@30 is not a supported D415 depth mode"):
+        parse_config(
+            "cameras: [{name: c, serial: '1', backend: realsense, width: 1920, height: 1080}]"
+        )
+
+
+def test_advanced_json_needs_advanced_mode(fakes, tmp_path):
+    good = tmp_path / "preset.json"
+    good.write_text('{"parameters": {"param-depthunits": "1000"}}')
+    config = rig_config(1)
+    config.cameras[0].realsense.advanced_json = good
+    with pytest.raises(DeviceError, match="advanced mode is off"):
+        create_sources(config, FakeDirectory(fakes))
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    config.cameras[0].realsense.advanced_json = bad
+    with pytest.raises(DeviceError, match="not valid JSON"):
+        create_sources(config, FakeDirectory(fakes))
+
+
+def test_describe_lists_modes_and_usb(fakes):
+    desc = describe(fakes[0].device)
+    assert (desc.serial, desc.firmware, desc.usb_type, desc.usb2) == (
+        SERIALS[0],
+        "5.16.0.1",
+        "3.2",
+        False,
+    )
+    assert desc.depth_ir_modes() == sorted(
+        [(640, 360, 30), (1280, 720, 30), (848, 480, 30), (848, 480, 60), (848, 480, 90)]
+    )
+
+
+def _frames_of(camera: str, readers_out: list[Frame]) -> list[Frame]:
+    return [f for f in readers_out if f.camera == camera]
+
+
+def test_a_stalled_camera_disconnects_and_reconnects_while_the_others_stream(fakes):
+    config = rig_config(timeout_s=0.3, attempts=2)
+    directory = FakeDirectory(fakes)
+    sources = create_sources(config, directory)
+    frames: list[Frame] = []
+    states: list[tuple[str, str]] = []
+    lock = threading.Lock()
+
+    def on_frame(f: Frame) -> None:
+        with lock:
+            frames.append(f)
+
+    readers = [
+        CameraReader(s, on_frame, lambda cam, st, info: states.append((cam, st)))
+        for s in sources
+    ]
+    before = {t.name for t in threading.enumerate()}
+    rig = FakeRig(fakes)
+    for r in readers:
+        r.start()
+    rig.start()
+    try:
+        assert wait_until(lambda: all(r.state == "streaming" for r in readers), 5)
+        fakes[2].pause()  # cam2 stops delivering: a firmware hang or a bad cable
+        assert wait_until(lambda: readers[2].state == "disconnected", 3)
+        n_others = len(_frames_of("cam0", frames))
+        # cam2 fails to restart, and gets a hardware reset before its last try
+        assert wait_until(lambda: sources[2].hardware_resets == 1, 5)  # type: ignore[attr-defined]
+        assert len(_frames_of("cam0", frames)) > n_others + 15, "the others keep streaming"
+        fakes[2].start(own_thread=False)
+        assert wait_until(lambda: readers[2].state == "streaming", 8)
+        n2 = len(_frames_of("cam2", frames))
+        assert wait_until(lambda: len(_frames_of("cam2", frames)) > n2 + 10, 3)
+        assert readers[2].reconnects == 1
+
+        directory.unplug(SERIALS[1])  # cam1's cable is pulled
+        assert wait_until(lambda: readers[1].state == "disconnected", 2)
+        directory.plug(SERIALS[1])
+        assert wait_until(lambda: readers[1].state == "streaming", 5)
+        assert readers[1].reconnects == 1
+    finally:
+        rig.close()
+        for r in readers:
+            r.request_stop()
+        for r in readers:
+            r.stop()
+    assert ("cam2", "disconnected") in states and ("cam1", "disconnected") in states
+    assert all(r.state == "stopped" and not r.alive for r in readers)
+    leaked = {t.name for t in threading.enumerate() if t.is_alive()} - before
+    assert not leaked, leaked
+
+
+@pytest.mark.hardware
+def test_a_real_d415_streams():
+    rs = load_sdk()
+    devices = rs.context().query_devices()
+    if len(devices) == 0:
+        pytest.skip("no RealSense camera attached")
+    from capture_service.sources.realsense.devices import ContextDirectory
+
+    serial = devices[0].get_info(rs.camera_info.serial_number)
+    cam = CameraConfig(name="cam0", serial=serial, backend="realsense")
+    camera = RealSenseCamera(cam, np.eye(4), ContextDirectory())
+    camera.connect()
+    try:
+        frames = [camera.read(2.0) for _ in range(30)]
+    finally:
+        camera.disconnect()
+    numbers = [f.frame_number for f in frames]
+    assert numbers == sorted(numbers) and len(set(numbers)) == 30
+    assert all((f.depth > 0).mean() > 0.1 for f in frames[10:])
+
+
+def test_import_works_when_the_sdk_cannot_load():
+    code = (
+        "import sys; sys.modules['pyrealsense2'] = None\n"
+        "import capture_service.service\n"
+        "from capture_service.config import parse_config\n"
+        "from capture_service.sources import create_sources\n"
+        "c = parse_config(\"cameras: [{name: c, serial: '1', backend: realsense}]\")\n"
+        "try:\n"
+        "    create_sources(c)\n"
+        "except Exception as e:\n"
+        "    print(type(e).__name__, e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("RealSenseUnavailable")
+    assert "pyrealsense2" in out.stdout and "pip install" in out.stdout
