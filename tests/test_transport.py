@@ -135,12 +135,14 @@ def test_slow_consumer_drops_oldest_and_never_blocks_the_publisher(rig_session):
         stream = client.subscribe("capture/test/a/depth/raw", buffer=4)
         probe = make_frame("a", 0, rng)
         assert wait_until(lambda: (pub.publish_frame(probe, 0, 0), stream.received > 0)[1], 10)
+        time.sleep(0.3)  # a second probe may still be on its way
+        before = stream.received
         frames = [make_frame("a", n, rng) for n in range(1, 101)]
         t0 = time.perf_counter()
         for f in frames:
             pub.publish_frame(f, f.frame_number, 0)
         publish_s = time.perf_counter() - t0
-        assert wait_until(lambda: stream.received >= 101, 10)
+        assert wait_until(lambda: stream.received >= before + 100, 10)
         assert stream.dropped >= 96  # only the 4 newest are kept
         kept = []
         while (msg := stream.get(timeout=0.2)) is not None:
