@@ -74,6 +74,9 @@ class MockCameraConfig(_Model):
     clock_drift_ppm: float | None = Field(
         None, description="Device clock rate error; random (seeded) within ±40 ppm when unset."
     )
+    sync_cable: bool = Field(
+        True, description="False: the sync cable is loose, so a slave free-runs untriggered."
+    )
 
 
 # (width, height, fps) of the D415's depth + infrared modes this service supports

@@ -18,7 +18,7 @@ from capture_service.denoise.stage import DenoiseStage, DepthDenoiser
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
-from capture_service.sync import SyncAssembler
+from capture_service.sync import SyncAssembler, SyncMonitor
 from capture_service.transport.keys import Keys
 from capture_service.transport.publisher import RigPublisher
 from capture_service.transport.session import build_config, open_session
@@ -57,8 +57,10 @@ class CaptureService:
         listen: list[str] | None = None,
         connect: list[str] | None = None,
         zenoh_config: Path | None = None,
+        devices: Any = None,
     ) -> None:
         self.config = config
+        self._devices = devices  # RealSense device directory; the attached cameras when None
         self.keys = Keys(config.zenoh.prefix, config.rig)
         self._zenoh_conf = build_config(
             config.zenoh, listen=listen, connect=connect, config_file=zenoh_config
@@ -86,11 +88,18 @@ class CaptureService:
             on_set=self._enqueue,
             on_late=lambda frame, set_id, t_sync: self._enqueue(_Late(frame, set_id, t_sync)),
         )
+        self.sync_monitor = SyncMonitor(
+            {c.name: c.sync_role for c in config.cameras},
+            round(1e9 / config.fps),
+            config.tolerance_ns(),
+        )
+        self._sync_problems: set[tuple[str, str]] = set()
+        self._sync_report: dict[str, Any] = self.sync_monitor.report()
 
     # --- life cycle ------------------------------------------------------------------------
 
     def start(self) -> None:
-        sources = create_sources(self.config)
+        sources = create_sources(self.config, self._devices)
         denoiser: DepthDenoiser | None = None
         dcfg = self.config.denoiser
         if dcfg.enabled and dcfg.kind == "bilateral":
@@ -125,7 +134,7 @@ class CaptureService:
                 denoiser, self._publish_denoised, workers=self.config.denoiser.workers
             )
         self._started_ns = time.monotonic_ns()
-        self.readers = [CameraReader(s, self.assembler.push, self._on_state) for s in sources]
+        self.readers = [CameraReader(s, self._on_frame, self._on_state) for s in sources]
         dispatcher = threading.Thread(target=self._dispatch, name="dispatch", daemon=True)
         self._threads = [dispatcher]
         dispatcher.start()
@@ -204,9 +213,28 @@ class CaptureService:
             self._queue.append(item)
             self._wake.notify()
 
+    def _on_frame(self, frame: Frame) -> None:
+        # reader threads: both are short and never block
+        self.sync_monitor.observe(frame)
+        self.assembler.push(frame)
+
+    def _check_sync(self) -> None:
+        self._sync_report = self.sync_monitor.report()
+        problems = {(p["camera"], p["kind"]): p["message"] for p in self._sync_report["problems"]}
+        for key in sorted(problems.keys() - self._sync_problems):
+            log.warning("sync: %s", problems[key])
+        for camera, kind in sorted(self._sync_problems - problems.keys()):
+            log.info("sync: %s is in step with the rig again (was %s)", camera, kind)
+        self._sync_problems = set(problems)
+
     def _on_state(self, camera: str, state: CameraState, info: CameraInfo | None) -> None:
+        if state == "streaming":
+            self.sync_monitor.reset(camera)
         if self.publisher is not None and info is not None:
             self.publisher.publish_info(info, connected=state == "streaming")
+        if state == "finished" and all(r.state == "finished" for r in self.readers):
+            log.info("every recording has played to its end; stopping")
+            self._stop.set()
 
     def _dispatch(self) -> None:
         next_status = time.monotonic() + self.config.status_interval_s
@@ -232,6 +260,7 @@ class CaptureService:
                 last_rate = now
             if now >= next_status:
                 next_status = now + self.config.status_interval_s
+                self._check_sync()
                 if self.publisher is not None:
                     self.publisher.publish_status(self.status())
             if now >= next_stats:
@@ -312,6 +341,7 @@ class CaptureService:
                 "skew_ms_p50": _percentile(self._skew_ms, 0.5),
                 "skew_ms_max": max(self._skew_ms) if self._skew_ms else None,
             },
+            "sync": self._sync_report,
             "denoiser": self.denoise.status() if self.denoise else {"enabled": False},
             "recorder": {"state": "off"},
         }

@@ -13,6 +13,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from capture_service.frames import Frame, FrameSet
 
@@ -165,3 +166,122 @@ class SyncAssembler:
         self._recent.append(_Emitted(set_id, p.t_ref_ns, t_sync, frozenset(p.frames)))
         ordered = {c: p.frames[c] for c in self.cameras if c in p.frames}
         return FrameSet(set_id=set_id, t_sync_ns=t_sync, frames=ordered, missing=missing)
+
+
+@dataclass
+class _Track:
+    samples: deque[tuple[int, int]]  # (t_global_ns, unwrapped offset from the reference)
+    last: int | None = None
+
+
+class SyncMonitor:
+    """Tells whether hardware-synchronised cameras really are: a slave whose trigger does not
+    reach it free-runs, at a phase and drift of its own, and a camera further from the rig than
+    the tolerance lands in sets of its own.
+
+    Each frame's capture time is compared with the reference camera's (the master, else the
+    first) modulo the frame period, and unwrapped, so a drift shows as a slope.
+    """
+
+    LOCK_NS = 1_500_000  # a triggered camera stays well within this of the master
+    DRIFT_PPM = 20.0  # free-running D415 clocks differ by tens of ppm
+    MIN_SAMPLES = 60
+    MIN_DRIFT_SPAN_NS = 20_000_000_000
+
+    def __init__(
+        self,
+        roles: dict[str, str],
+        period_ns: int,
+        tolerance_ns: int,
+        window: int = 900,
+    ) -> None:
+        masters = [name for name, role in roles.items() if role == "master"]
+        self.reference = masters[0] if masters else next(iter(roles))
+        self.roles = roles
+        self.period_ns = period_ns
+        self.tolerance_ns = tolerance_ns
+        self._lock = threading.Lock()
+        self._ref_ns: int | None = None
+        self._tracks = {
+            name: _Track(deque(maxlen=window)) for name in roles if name != self.reference
+        }
+
+    def observe(self, frame: Frame) -> None:
+        """Called for every frame, from the reader threads."""
+        with self._lock:
+            if frame.camera == self.reference:
+                self._ref_ns = frame.t_global_ns
+                return
+            track = self._tracks.get(frame.camera)
+            if track is None or self._ref_ns is None:
+                return
+            p = self.period_ns
+            offset = (frame.t_global_ns - self._ref_ns + p // 2) % p - p // 2
+            if track.last is not None:  # follow a drift across the period boundary
+                offset += round((track.last - offset) / p) * p
+            track.last = offset
+            track.samples.append((frame.t_global_ns, offset))
+
+    def reset(self, camera: str) -> None:
+        """Forget a camera's history (it reconnected: its phase may have changed)."""
+        with self._lock:
+            if camera == self.reference:
+                for track in self._tracks.values():
+                    track.samples.clear()
+                    track.last = None
+            elif camera in self._tracks:
+                self._tracks[camera].samples.clear()
+                self._tracks[camera].last = None
+
+    def report(self) -> dict[str, Any]:
+        """Per camera: offset from the reference (ms), drift (ppm), and the problems found."""
+        cameras: dict[str, Any] = {}
+        problems: list[dict[str, str]] = []
+        with self._lock:
+            tracks = {name: list(t.samples) for name, t in self._tracks.items()}
+        p = self.period_ns
+        for name, samples in tracks.items():
+            if len(samples) < self.MIN_SAMPLES:
+                cameras[name] = {"offset_ms": None, "drift_ppm": None}
+                continue
+            recent = sorted(o for _, o in samples[-self.MIN_SAMPLES :])
+            median = recent[len(recent) // 2]
+            wrapped = (median + p // 2) % p - p // 2
+            drift = None
+            span = samples[-1][0] - samples[0][0]
+            if span >= self.MIN_DRIFT_SPAN_NS:
+                t = [s[0] - samples[0][0] for s in samples]
+                o = [s[1] for s in samples]
+                mt, mo = sum(t) / len(t), sum(o) / len(o)
+                var = sum((x - mt) ** 2 for x in t)
+                drift = sum((x - mt) * (y - mo) for x, y in zip(t, o, strict=True)) / var * 1e6
+            cameras[name] = {
+                "offset_ms": round(wrapped / 1e6, 3),
+                "drift_ppm": None if drift is None else round(drift, 1),
+            }
+            if self.roles[name] == "slave" and (
+                abs(wrapped) > self.LOCK_NS or (drift is not None and abs(drift) > self.DRIFT_PPM)
+            ):
+                how = f"{wrapped / 1e6:+.1f} ms from {self.reference}"
+                if drift is not None:
+                    how += f", drifting {drift:+.0f} ppm"
+                problems.append(
+                    {
+                        "camera": name,
+                        "kind": "free_running",
+                        "message": f"{name} is configured as a sync slave but free-runs ({how}): "
+                        "check its sync cable and that the master is streaming",
+                    }
+                )
+            elif abs(wrapped) > self.tolerance_ns:
+                problems.append(
+                    {
+                        "camera": name,
+                        "kind": "beyond_tolerance",
+                        "message": f"{name}'s frames are {wrapped / 1e6:+.1f} ms from "
+                        f"{self.reference}'s, beyond the sync tolerance of "
+                        f"{self.tolerance_ns / 1e6:.1f} ms: they land in sets of their own; "
+                        "sync the cameras or raise sync.tolerance_ms",
+                    }
+                )
+        return {"reference": self.reference, "cameras": cameras, "problems": problems}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import pytest
 from conftest import endpoint, free_port
@@ -78,7 +79,34 @@ def test_faults_keep_the_other_cameras_streaming_and_the_unplugged_one_returns(
     assert final["cam1"]["dropped"] > 0 and final["cam0"]["dropped"] == 0
     assert final["cam2"]["late"] > 0
     assert final["cam3"]["missing_from_sets"] > 60
+    # drops, late frames and a replug are no reason to doubt the hardware sync
+    assert all(s["sync"]["problems"] == [] for s in statuses)
+    assert statuses[-1]["sync"]["cameras"]["cam1"]["offset_ms"] is not None
     # the info topic said so too: connected, gone, back (and gone again at shutdown)
     states = [i["connected"] for i in infos]
     first_loss = states.index(False)
     assert True in states[first_loss:]
+
+
+def test_a_slave_without_its_sync_cable_is_reported(tmp_path, service_process):
+    from conftest import wait_until
+
+    from capture_service.config import load_config
+
+    config = Path(__file__).parents[1] / "deploy" / "mock-rig-sync-fault.yaml"
+    assert not load_config(config).cameras[2].mock.sync_cable
+    port = free_port()
+    service = service_process(
+        "run", "--config", str(config), "--listen", endpoint(port), "--duration", "20"
+    )
+    with CaptureClient(connect=[endpoint(port)]) as client:
+
+        def reported() -> list[dict]:
+            answers = client.status("mock", timeout=1.0)
+            return answers[0]["sync"]["problems"] if answers else []
+
+        assert wait_until(lambda: reported() != [], 10), service.output[-2000:]
+        problems = reported()
+    service.stop()
+    assert [(p["camera"], p["kind"]) for p in problems] == [("cam2", "free_running")]
+    assert "sync: cam2 is configured as a sync slave but free-runs" in service.output

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -198,3 +200,70 @@ def test_flush_emits_pending_sets(rig):
     asm.push(frame("cam0", 0, 0))
     asm.flush()
     assert len(sets) == 1 and sets[0].missing == ["cam1", "cam2", "cam3"]
+
+
+# --- the sync monitor ----------------------------------------------------------------------
+
+ROLES = {"cam0": "master", "cam1": "slave", "cam2": "slave", "cam3": "none"}
+
+
+def feed_monitor(
+    monitor,
+    seconds: float,
+    offsets: dict[str, Callable[[float], float]],
+    jitter_ns: int = 150_000,
+    start_s: float = 0.0,
+):
+    """Frames of every camera for `seconds`; offsets[cam](t) is its capture-time offset (ns)."""
+    rng = np.random.default_rng(3)
+    first = int(start_s * 30)
+    for n in range(first, first + int(seconds * 30)):
+        t0 = 10**12 + n * PERIOD
+        for cam in ROLES:
+            off = offsets.get(cam, lambda t: 0.0)(n / 30) if cam != "cam0" else 0.0
+            t = t0 + int(off + (rng.normal(0, jitter_ns) if cam != "cam0" else 0))
+            monitor.observe(frame(cam, n, t))
+
+
+def test_sync_monitor_passes_a_triggered_rig():
+    from capture_service.sync import SyncMonitor
+
+    monitor = SyncMonitor(ROLES, PERIOD, TOL)
+    feed_monitor(monitor, 25, {"cam3": lambda t: 9e6 + 40e-6 * t * 1e9})
+    report = monitor.report()
+    assert report["reference"] == "cam0"
+    assert report["problems"] == []  # cam3 free-runs, as configured (sync_role none)
+    assert abs(report["cameras"]["cam1"]["offset_ms"]) < 0.2
+    assert abs(report["cameras"]["cam1"]["drift_ppm"]) < 5
+    assert report["cameras"]["cam3"]["drift_ppm"] == pytest.approx(40, abs=3)
+
+
+def test_sync_monitor_finds_a_slave_that_free_runs():
+    from capture_service.sync import SyncMonitor
+
+    # in phase by chance, but drifting at 35 ppm: caught by the drift once 20 s are seen
+    monitor = SyncMonitor(ROLES, PERIOD, TOL)
+    feed_monitor(monitor, 10, {"cam2": lambda t: 35e-6 * t * 1e9})
+    assert monitor.report()["problems"] == []  # too short to tell
+    feed_monitor(monitor, 15, {"cam2": lambda t: 35e-6 * t * 1e9}, start_s=10)
+    problems = monitor.report()["problems"]
+    assert [(p["camera"], p["kind"]) for p in problems] == [("cam2", "free_running")]
+    assert "+35 ppm" in problems[0]["message"] and "sync cable" in problems[0]["message"]
+
+    # out of phase: caught within two seconds; and across the period boundary (unwrapped)
+    monitor = SyncMonitor(ROLES, PERIOD, TOL)
+    feed_monitor(monitor, 3, {"cam1": lambda t: PERIOD / 2 - 1e6 + 2e-3 * t * 1e9})
+    problems = monitor.report()["problems"]
+    assert [(p["camera"], p["kind"]) for p in problems] == [("cam1", "free_running")]
+
+
+def test_sync_monitor_flags_cameras_beyond_the_tolerance():
+    from capture_service.sync import SyncMonitor
+
+    monitor = SyncMonitor(ROLES, PERIOD, 2_000_000)
+    feed_monitor(monitor, 3, {"cam3": lambda t: 5e6})
+    problems = monitor.report()["problems"]
+    assert [(p["camera"], p["kind"]) for p in problems] == [("cam3", "beyond_tolerance")]
+    assert "+5.0 ms from cam0's" in problems[0]["message"]
+    monitor.reset("cam3")  # reconnected: judged afresh
+    assert monitor.report()["problems"] == []

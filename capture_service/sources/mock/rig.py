@@ -216,7 +216,11 @@ class MockCamera(CameraSource):
     @property
     def triggered(self) -> bool:
         """Whether the master's sync pulse drives this camera's frame timing."""
-        return self.rig.synchronised and self.config.sync_role in ("master", "slave")
+        return (
+            self.rig.synchronised
+            and self.config.sync_role in ("master", "slave")
+            and self.config.mock.sync_cable
+        )
 
     def trigger_time_ns(self, j: int) -> int:
         """Nominal start of exposure of frame j (host monotonic clock), without jitter."""
