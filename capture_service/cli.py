@@ -53,6 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--config", type=Path, metavar="FILE", help="service config (YAML)")
     run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    run.add_argument(
+        "--mock",
+        action="store_true",
+        help="run the mock rig even when RealSense cameras are attached (no --config only)",
+    )
     run.add_argument("--truth", action="store_true", help="mock rig: also publish the clean depth")
     run.add_argument(
         "--denoise",
@@ -77,7 +82,25 @@ def build_parser() -> argparse.ArgumentParser:
     listen.set_defaults(handler=cmd_listen)
 
     devices = sub.add_parser("devices", help="list attached RealSense cameras")
+    devices.add_argument("--json", action="store_true", help="print JSON, one object per camera")
     devices.set_defaults(handler=cmd_devices)
+
+    record = sub.add_parser(
+        "record", help="record a camera's raw SDK stream (.db3) for the realsense-playback source"
+    )
+    record.add_argument("output", type=Path, metavar="OUT.db3", help="the recording to write")
+    record.add_argument(
+        "--raw-sdk",
+        action="store_true",
+        help="record librealsense's own stream of one camera (the only kind of recording yet)",
+    )
+    which = record.add_mutually_exclusive_group(required=True)
+    which.add_argument("--serial", help="the camera's serial (default settings)")
+    which.add_argument("--camera", metavar="NAME", help="a camera of --config, with its settings")
+    record.add_argument("--config", type=Path, metavar="FILE", help="service config (YAML)")
+    record.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    record.add_argument("--overwrite", action="store_true", help="replace OUT.db3 if it exists")
+    record.set_defaults(handler=cmd_record)
 
     denoise = sub.add_parser(
         "denoise", help="a stand-alone denoise worker: subscribes raw, publishes denoised"
@@ -171,7 +194,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     from capture_service.config import default_mock_config, load_config
     from capture_service.service import CaptureService
 
-    config = load_config(args.config) if args.config else default_mock_config()
+    if args.config:
+        config = load_config(args.config)
+    else:
+        from capture_service.sources.realsense import attached_rig_config
+
+        attached = None if args.mock else attached_rig_config()
+        if attached is None:
+            config = default_mock_config()
+            log.debug("no RealSense camera attached: running the mock rig")
+        else:
+            config = attached
+            log.info("running the %d attached RealSense cameras", len(config.cameras))
     if args.truth:
         config.mock.truth = True
     if args.denoise is not None:
@@ -257,8 +291,54 @@ def _print_report(
 
 
 def cmd_devices(args: argparse.Namespace) -> int:
-    print("RealSense support is not built in yet: no cameras can be listed.")
-    print("The mock rig (backend: mock) simulates four D415s: run `capture-service run`.")
+    from capture_service.sources.realsense.devices import (
+        description_json,
+        format_devices,
+        list_devices,
+    )
+    from capture_service.sources.realsense.sdk import sdk_version
+
+    found = list_devices()  # RealSenseUnavailable (exit 2) says why the SDK cannot load
+    if args.json:
+        print(json.dumps([description_json(d) for d in found], indent=2))
+    else:
+        print(format_devices(found, sdk_version() or "?"))
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from capture_service.config import CameraConfig, load_config
+    from capture_service.sources.realsense.record import record_raw
+
+    if not args.raw_sdk:
+        raise UserError(
+            "recording synchronised sets is not available yet; "
+            "`record --raw-sdk OUT.db3 --serial S` records one camera's SDK stream"
+        )
+    if args.camera:
+        if args.config is None:
+            raise UserError("--camera needs --config (the file that defines the camera)")
+        config = load_config(args.config)
+        cams = {c.name: c for c in config.cameras}
+        if args.camera not in cams:
+            raise UserError(f"{args.config}: no camera {args.camera!r} (it has: {', '.join(cams)})")
+        cam = cams[args.camera].model_copy(update={"backend": "realsense"})
+    else:
+        cam = CameraConfig(name="cam0", serial=args.serial, backend="realsense")
+    stop = threading.Event()
+    _install_stop_handlers(stop.set)
+
+    def progress(frames: int, elapsed: float) -> None:
+        print(f"\r{args.output}: {frames} frames, {elapsed:.0f} s", end="", file=sys.stderr)
+
+    result = record_raw(
+        cam, args.output, args.duration, stop=stop, progress=progress, overwrite=args.overwrite
+    )
+    print(file=sys.stderr)
+    print(
+        f"{result.path}: {result.depth_frames} depth + {result.ir_frames} infrared frames of "
+        f"{result.serial} in {result.seconds:.1f} s; play it with backend realsense-playback"
+    )
     return 0
 
 

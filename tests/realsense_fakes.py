@@ -7,6 +7,7 @@ metadata, recorder and playback) is the real SDK.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import threading
 import time
@@ -139,7 +140,9 @@ class FakeD415:
         """Inject captures at the frame rate (from a thread of its own unless in a FakeRig)."""
         self._running.set()
         if own_thread and self._thread is None:
-            self._thread = threading.Thread(target=self._run, name=f"fake-{self.serial}", daemon=True)
+            self._thread = threading.Thread(
+                target=self._run, name=f"fake-{self.serial}", daemon=True
+            )
             self._thread.start()
 
     def pause(self) -> None:
@@ -160,10 +163,9 @@ class FakeD415:
         if not self.running:
             return
         self.number += 1
-        try:
+        # a sensor that is not streaming refuses the frame: it is lost, as on USB
+        with contextlib.suppress(RuntimeError):
             self.inject(self.number, pixels)
-        except RuntimeError:
-            pass  # the sensor is not streaming right now: the frame is lost, as on USB
 
     def _run(self) -> None:
         _tick_at_rate([self], self.fps, self._closed)

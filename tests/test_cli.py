@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -25,7 +26,7 @@ def test_unknown_config_key_exits_non_zero_with_one_message(tmp_path):
     assert "Traceback" not in result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert lines == [
-        f"capture-service: error: {cfg}:3: unknown key 'colour'; remove it or check its spelling (allowed in cameras.0: name, serial, backend, width, height, fps, sync_role, preset, mock)"
+        f"capture-service: error: {cfg}:3: unknown key 'colour'; remove it or check its spelling (allowed in cameras.0: name, serial, backend, width, height, fps, sync_role, preset, mock, realsense)"
     ]
 
 
@@ -54,7 +55,21 @@ def test_debug_shows_the_traceback(tmp_path):
 def test_devices_says_plainly_there_are_none():
     result = run_cli("devices")
     assert result.returncode == 0
-    assert "no cameras" in result.stdout
+    assert result.stdout.startswith("No RealSense camera attached (librealsense 2.")
+    assert "udev rules" in result.stdout and "mock rig" in result.stdout
+    as_json = run_cli("devices", "--json")
+    assert as_json.returncode == 0 and json.loads(as_json.stdout) == []
+
+
+def test_record_explains_what_it_can_record(tmp_path):
+    result = run_cli("record", str(tmp_path / "a.db3"), "--serial", "123")
+    assert result.returncode == 2 and "--raw-sdk" in result.stderr
+    result = run_cli("record", str(tmp_path / "a.bag"), "--serial", "123", "--raw-sdk")
+    assert result.returncode == 2 and "only .db3" in result.stderr
+    result = run_cli("record", str(tmp_path / "a.db3"), "--serial", "123", "--raw-sdk")
+    assert result.returncode == 2
+    assert "no RealSense with serial 123 is attached (attached: none)" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_status_without_a_service_says_so():
@@ -64,15 +79,17 @@ def test_status_without_a_service_says_so():
     assert f"no capture service answered on {endpoint(port)}" in result.stderr
 
 
-def test_camera_backend_not_available_names_the_camera_and_the_fix(tmp_path):
+def test_an_absent_camera_names_the_camera_and_the_fix(tmp_path):
     cfg = tmp_path / "rs.yaml"
     cfg.write_text(
         f"zenoh: {{listen: ['{endpoint(free_port())}']}}\ncameras:\n  - {{name: front, serial: '123', backend: realsense}}\n"
     )
     result = run_cli("run", "--config", str(cfg), "--duration", "1")
     assert result.returncode == 2
-    assert "camera front: backend 'realsense' is not available" in result.stderr
-    assert "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines() == [
+        "capture-service: error: camera front: no RealSense with serial 123 is attached "
+        "(attached: none); fix the serial in the config, or run `capture-service devices`"
+    ]
 
 
 def test_port_in_use_is_one_clear_message(service_process):

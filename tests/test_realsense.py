@@ -10,6 +10,15 @@ import time
 
 import numpy as np
 import pytest
+from conftest import wait_until
+from realsense_fakes import (
+    USB2_MODES,
+    FakeD415,
+    FakeDirectory,
+    FakeRig,
+    depth_pattern,
+    ir_pattern,
+)
 
 from capture_service.config import CameraConfig, ServiceConfig, parse_config
 from capture_service.errors import DeviceError, UserError
@@ -19,8 +28,6 @@ from capture_service.sources.realsense.camera import RealSenseCamera
 from capture_service.sources.realsense.devices import describe
 from capture_service.sources.realsense.sdk import load_sdk
 from capture_service.sync import SyncAssembler
-from tests.conftest import wait_until
-from tests.realsense_fakes import FakeD415, FakeDirectory, FakeRig, depth_pattern, ir_pattern
 
 SERIALS = ["817612070001", "817612070002", "817612070003", "817612070004"]
 
@@ -148,7 +155,6 @@ def test_unknown_serial_names_the_serials_found(fakes):
 
 
 def test_a_mode_the_device_lacks_lists_what_it_offers(caplog):
-    from tests.realsense_fakes import USB2_MODES
 
     fake = FakeD415(SERIALS[0], usb="2.1", modes=USB2_MODES)
     with caplog.at_level(logging.WARNING), pytest.raises(DeviceError) as err:
@@ -209,8 +215,7 @@ def test_a_stalled_camera_disconnects_and_reconnects_while_the_others_stream(fak
             frames.append(f)
 
     readers = [
-        CameraReader(s, on_frame, lambda cam, st, info: states.append((cam, st)))
-        for s in sources
+        CameraReader(s, on_frame, lambda cam, st, info: states.append((cam, st))) for s in sources
     ]
     before = {t.name for t in threading.enumerate()}
     rig = FakeRig(fakes)
@@ -285,3 +290,139 @@ def test_import_works_when_the_sdk_cannot_load():
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("RealSenseUnavailable")
     assert "pyrealsense2" in out.stdout and "pip install" in out.stdout
+
+
+def test_the_service_publishes_fake_cameras_and_reports_a_lost_one(fakes):
+    from conftest import endpoint, free_port
+
+    from capture_service.client import CaptureClient, ImageMessage, JsonMessage
+    from capture_service.service import CaptureService
+
+    config = rig_config(2, timeout_s=0.3)
+    config.rig = "lab"
+    directory = FakeDirectory(fakes[:2])
+    port = free_port()
+    service = CaptureService(config, listen=[endpoint(port)], connect=[], devices=directory)
+    rig = FakeRig(fakes[:2])
+    with CaptureClient(connect=[endpoint(port)]) as client:
+        service.start()
+        try:
+            depth = client.subscribe("capture/lab/cam1/depth/raw", buffer=64)
+            infos = client.subscribe("capture/lab/cam1/info", buffer=16)
+            rig.start()
+            received: list[ImageMessage] = []
+            deadline = time.monotonic() + 10
+            while len(received) < 15 and time.monotonic() < deadline:
+                msg = depth.get(timeout=0.5)
+                if isinstance(msg, ImageMessage):
+                    received.append(msg)
+            assert len(received) >= 15
+            for msg in received:
+                n = msg.meta["frame"]
+                np.testing.assert_array_equal(msg.image, depth_pattern(SERIALS[1], n, 640, 360))
+                assert msg.meta["serial"] == SERIALS[1]
+                assert msg.meta["t_device_ns"] == round(fakes[1].t_ms(n) * 1000) * 1000
+            directory.unplug(SERIALS[1])
+
+            def lost() -> bool:
+                msg = infos.get(timeout=0.2)
+                return isinstance(msg, JsonMessage) and msg.data["connected"] is False
+
+            assert wait_until(lost, 5)
+            status = client.status("lab")[0]
+            assert status["cameras"]["cam1"]["state"] == "disconnected"
+            assert status["cameras"]["cam0"]["state"] == "streaming"
+            info = client.camera_info("lab", "cam1")
+            assert info is not None and info["connected"] is False
+            assert info["backend"] == "realsense" and info["usb_type"] == "3.2"
+        finally:
+            rig.close()
+            service.close()
+
+
+def test_a_recording_plays_back_byte_identical_through_the_service(tmp_path, service_process):
+    from conftest import endpoint, free_port
+
+    from capture_service.client import CaptureClient, ImageMessage
+    from capture_service.sources.realsense.record import record_raw
+
+    fake = FakeD415(SERIALS[0])
+    path = tmp_path / "cam0.db3"
+    cam = CameraConfig(name="cam0", serial=SERIALS[0], backend="realsense")
+    fake.start()
+    try:
+        result = record_raw(cam, path, duration_s=1.5, directory=FakeDirectory([fake]))
+    finally:
+        fake.close()
+    assert result.depth_frames >= 30 and result.ir_frames >= 30
+    assert path.exists()
+
+    client_port = free_port()
+    config = tmp_path / "playback.yaml"
+    config.write_text(
+        "rig: replayed\n"
+        f"zenoh: {{listen: ['{endpoint(free_port())}'], connect: ['{endpoint(client_port)}']}}\n"
+        "cameras:\n"
+        f"  - {{name: cam0, serial: '{SERIALS[0]}', backend: realsense-playback,\n"
+        "     realsense: {file: cam0.db3}}\n"
+    )
+    with CaptureClient(listen=[endpoint(client_port)], connect=[]) as client:
+        depth = client.subscribe("capture/replayed/cam0/depth/raw", buffer=256)
+        ir = client.subscribe("capture/replayed/cam0/ir", buffer=256)
+        proc = service_process("run", "--config", str(config))
+        assert proc.wait(30) == 0, proc.output
+        received: list[ImageMessage] = []
+        while (msg := depth.get(timeout=0.5)) is not None:
+            if isinstance(msg, ImageMessage):
+                received.append(msg)
+        while (msg := ir.get(timeout=0.1)) is not None:
+            # infrared k travels with depth k (a playback pipeline can pair it with k-1)
+            assert isinstance(msg, ImageMessage)
+            np.testing.assert_array_equal(
+                msg.image, ir_pattern(SERIALS[0], msg.meta["frame"], 640, 360)
+            )
+    assert "played to its end" in proc.output
+    numbers = [m.meta["frame"] for m in received]
+    assert numbers == sorted(set(numbers)), "no repeated frames"
+    assert len(received) >= 0.8 * result.depth_frames
+    for msg in received:
+        expected = depth_pattern(SERIALS[0], msg.meta["frame"], 640, 360)
+        np.testing.assert_array_equal(msg.image, expected)
+        assert msg.meta["t_device_ns"] == round(fake.t_ms(msg.meta["frame"]) * 1000) * 1000
+
+
+def test_devices_are_listed_with_their_modes(fakes):
+    from capture_service.sources.realsense.devices import format_devices
+
+    slow = FakeD415("817612070009", usb="2.1", modes=USB2_MODES)
+    text = format_devices([describe(fakes[0].device), describe(slow.device)], "2.59.1")
+    lines = text.splitlines()
+    assert lines[0] == "2 RealSense cameras attached (librealsense 2.59.1):"
+    assert lines[1].split() == [
+        SERIALS[0],
+        "Intel",
+        "RealSense",
+        "D415",
+        "firmware",
+        "5.16.0.1",
+        "USB",
+        "3.2",
+    ]
+    assert lines[2].endswith("640x360 @ 30, 848x480 @ 30/60/90, 1280x720 @ 30")
+    assert "USB 2.1  (USB 2: reduced modes)" in lines[3]
+    assert lines[4].endswith("640x360 @ 6/15, 848x480 @ 15")
+
+
+def test_a_rig_of_the_attached_cameras_is_the_default():
+    from capture_service.sources.realsense import rig_config_for
+
+    assert rig_config_for([]) is None
+    config = rig_config_for(["2", "1", "3"])
+    assert config is not None
+    assert [(c.name, c.serial, c.sync_role) for c in config.cameras] == [
+        ("cam0", "1", "master"),
+        ("cam1", "2", "slave"),
+        ("cam2", "3", "slave"),
+    ]
+    single = rig_config_for(["7"])
+    assert single is not None and single.cameras[0].sync_role == "none"

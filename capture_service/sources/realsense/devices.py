@@ -152,3 +152,51 @@ def list_devices() -> list[DeviceDescription]:
     """Descriptions of every attached RealSense camera (no streaming)."""
     rs = load_sdk()
     return [describe(dev) for dev in rs.context().query_devices()]
+
+
+def _mode_summary(modes: list[tuple[int, int, int]]) -> str:
+    by_size: dict[tuple[int, int], list[int]] = {}
+    for w, h, f in modes:
+        by_size.setdefault((w, h), []).append(f)
+    return ", ".join(
+        f"{w}x{h} @ {'/'.join(str(f) for f in sorted(fps))}"
+        for (w, h), fps in sorted(by_size.items())
+    )
+
+
+def format_devices(descriptions: list[DeviceDescription], sdk: str) -> str:
+    """What `capture-service devices` prints."""
+    if not descriptions:
+        return (
+            f"No RealSense camera attached (librealsense {sdk} found none).\n"
+            "Check the USB 3 cable and port, and that the udev rules are installed "
+            "(deploy/udev/99-realsense-libusb.rules; see the README).\n"
+            "Without cameras, `capture-service run` runs the mock rig of four simulated D415s."
+        )
+    n = len(descriptions)
+    lines = [f"{n} RealSense camera{'s' if n > 1 else ''} attached (librealsense {sdk}):"]
+    for d in descriptions:
+        usb = f"USB {d.usb_type}" + ("  (USB 2: reduced modes)" if d.usb2 else "")
+        lines.append(f"  {d.serial}  {d.name}  firmware {d.firmware}  {usb}")
+        lines.append(f"    depth Z16 + infrared Y8: {_mode_summary(d.depth_ir_modes()) or 'none'}")
+    return "\n".join(lines)
+
+
+def description_json(d: DeviceDescription) -> dict[str, object]:
+    return {
+        "serial": d.serial,
+        "name": d.name,
+        "firmware": d.firmware,
+        "usb_type": d.usb_type,
+        "product_line": d.product_line,
+        "modes": [
+            {
+                "stream": m.stream,
+                "format": m.format,
+                "width": m.width,
+                "height": m.height,
+                "fps": m.fps,
+            }
+            for m in d.modes
+        ],
+    }
