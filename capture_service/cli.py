@@ -62,8 +62,45 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="MODEL.onnx",
         help=f"denoise with this model (default: {DEFAULT_MODEL.name} from models/)",
     )
+    run.add_argument(
+        "--rerun",
+        metavar="MODE",
+        help="live view in Rerun: spawn[=PORT], connect[=URL], serve[=PORT], save=PATH or none "
+        "(overrides the config's viewer section)",
+    )
     _add_zenoh_flags(run, "default tcp/127.0.0.1:7447")
     run.set_defaults(handler=cmd_run)
+
+    view = sub.add_parser(
+        "view", help="show a running service in Rerun (subscribes over Zenoh; default spawn)"
+    )
+    view.add_argument(
+        "--rerun",
+        default="spawn",
+        metavar="MODE",
+        help="spawn[=PORT] (default), connect[=URL], serve[=PORT] or save=PATH",
+    )
+    view.add_argument("--rig", default="*", help="rig name (the first service that answers)")
+    view.add_argument("--prefix", default="capture")
+    view.add_argument(
+        "--every-nth", type=int, metavar="N", help="log one set in N (default: viewer.every_nth, 3)"
+    )
+    view.add_argument(
+        "--viewer-config",
+        type=Path,
+        metavar="FILE",
+        help="a service config whose viewer section (bind, memory limits, ...) applies",
+    )
+    view.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    view.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="how long to wait for the service to answer (5 s)",
+    )
+    _add_zenoh_flags(view, "none")
+    view.set_defaults(handler=cmd_view)
 
     listen = sub.add_parser("listen", help="subscribe and print per-topic rate, latency and drops")
     listen.add_argument(
@@ -170,6 +207,7 @@ def _install_stop_handlers(stop: Any) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     from capture_service.config import default_mock_config, load_config
     from capture_service.service import CaptureService
+    from capture_service.viewer.sink import parse_spec
 
     config = load_config(args.config) if args.config else default_mock_config()
     if args.truth:
@@ -177,8 +215,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.denoise is not None:
         config.denoiser.enabled, config.denoiser.kind = True, "onnx"
         config.denoiser.model = args.denoise
+    rerun = parse_spec(args.rerun) if args.rerun is not None else None
     service = CaptureService(
-        config, listen=args.listen, connect=args.connect, zenoh_config=args.zenoh_config
+        config,
+        listen=args.listen,
+        connect=args.connect,
+        zenoh_config=args.zenoh_config,
+        rerun=rerun,
     )
     _install_stop_handlers(service.stop)
     service.start()
@@ -254,6 +297,35 @@ def _print_report(
             flush=True,
         )
     print(f"-- dropped by this listener (slow consumer): {ring_dropped}", flush=True)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from capture_service.client import CaptureClient
+    from capture_service.config import ViewerConfig, load_config
+    from capture_service.viewer.sink import parse_spec
+    from capture_service.viewer.subscriber import view_service
+
+    spec = parse_spec(args.rerun)
+    viewer = load_config(args.viewer_config).viewer if args.viewer_config else ViewerConfig()
+    if args.every_nth is not None:
+        if args.every_nth < 1:
+            raise UserError(f"--every-nth {args.every_nth}: must be 1 or more")
+        viewer.every_nth = args.every_nth
+    stopped = threading.Event()
+    _install_stop_handlers(stopped.set)
+    with CaptureClient(
+        connect=args.connect, listen=args.listen, zenoh_config=args.zenoh_config, prefix=args.prefix
+    ) as client:
+        view_service(
+            client,
+            spec,
+            viewer,
+            rig=args.rig,
+            stop=stopped,
+            duration_s=args.duration,
+            timeout_s=args.timeout,
+        )
+    return 0
 
 
 def cmd_devices(args: argparse.Namespace) -> int:

@@ -128,9 +128,38 @@ class RecorderConfig(_Model):
 
 
 class ViewerConfig(_Model):
-    mode: Literal["none", "spawn", "connect", "serve", "save"] = "none"
-    target: str | None = Field(None, description="URL for connect, file path for save.")
-    every_nth: int = Field(3, ge=1, description="Log one set in this many.")
+    """Live inspection in Rerun (`run --rerun MODE` overrides mode and target)."""
+
+    mode: Literal["none", "spawn", "connect", "serve", "save"] = Field(
+        "none",
+        description="none; spawn a local viewer; connect to a running one; serve a gRPC "
+        "stream for viewers to connect to; save to an .rrd file.",
+    )
+    target: str | None = Field(
+        None,
+        description="URL for connect (rerun+http://HOST:PORT/proxy), port for spawn and "
+        "serve (9876), file path for save.",
+    )
+    every_nth: int = Field(3, ge=1, description="Log one set in this many (by set id).")
+    bind: str = Field(
+        "127.0.0.1",
+        description="Address the viewer's gRPC server binds to (spawn, serve). Loopback only "
+        "by default: the stream is unauthenticated.",
+    )
+    memory_limit: str = Field(
+        "2GiB",
+        description="Spawned viewer: it drops its oldest data beyond this (e.g. 2GiB, 25%).",
+    )
+    server_memory_limit: str = Field(
+        "512MiB",
+        description="gRPC server buffer for late viewers (spawn, serve); oldest dropped beyond.",
+    )
+    queue_sets: int = Field(
+        4, ge=1, description="Items waiting for the logging thread; the oldest is dropped beyond."
+    )
+    cloud_step: int = Field(
+        2, ge=1, le=16, description="Point clouds use every Nth pixel in both directions."
+    )
 
 
 class ServiceConfig(_Model):

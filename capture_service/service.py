@@ -22,6 +22,7 @@ from capture_service.sync import SyncAssembler
 from capture_service.transport.keys import Keys
 from capture_service.transport.publisher import RigPublisher
 from capture_service.transport.session import build_config, open_session
+from capture_service.viewer.sink import SinkSpec, spec_from_config
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +58,11 @@ class CaptureService:
         listen: list[str] | None = None,
         connect: list[str] | None = None,
         zenoh_config: Path | None = None,
+        rerun: SinkSpec | None = None,
     ) -> None:
         self.config = config
+        # the viewer sink: --rerun, else the config's viewer section (checked here, opened in start)
+        self.rerun_spec = rerun if rerun is not None else spec_from_config(config.viewer)
         self.keys = Keys(config.zenoh.prefix, config.rig)
         self._zenoh_conf = build_config(
             config.zenoh, listen=listen, connect=connect, config_file=zenoh_config
@@ -79,6 +83,8 @@ class CaptureService:
         self.session: Any = None
         self.publisher: RigPublisher | None = None
         self.denoise: DenoiseStage | None = None
+        self.viewer: Any = None  # a viewer.rerun_log.RigLogger while logging to Rerun
+        self.viewer_status: dict[str, Any] | None = None
         self.assembler = SyncAssembler(
             [c.name for c in config.cameras],
             config.tolerance_ns(),
@@ -104,7 +110,13 @@ class CaptureService:
                 threads=dcfg.threads or 1,
                 warmup_shape=(cam.height, cam.width),
             )
-        self.session = open_session(self._zenoh_conf)
+        if self.rerun_spec.mode != "none":
+            self._start_viewer(sources, denoised=denoiser is not None)
+        try:
+            self.session = open_session(self._zenoh_conf)
+        except BaseException:
+            self._close_viewer()
+            raise
         try:
             infos = [self._initial_info(s) for s in sources]
             self.publisher = RigPublisher(
@@ -119,6 +131,7 @@ class CaptureService:
             )
         except BaseException:
             self.session.close()
+            self._close_viewer()
             raise
         if denoiser is not None:
             self.denoise = DenoiseStage(
@@ -141,6 +154,26 @@ class CaptureService:
             self.keys.rig,
             endpoints,
         )
+
+    def _start_viewer(self, sources: list[Any], denoised: bool) -> None:
+        # imported here: rerun loads only when a viewer is asked for
+        from capture_service.viewer.rerun_log import RigLogger
+
+        infos = [self._initial_info(s) for s in sources]
+        self.viewer = RigLogger(
+            self.config.rig,
+            self.rerun_spec,
+            self.config.viewer,
+            cameras=[i.name for i in infos],
+            denoised=denoised,
+        )
+        for info in infos:
+            self.viewer.submit_info(info.to_json())
+
+    def _close_viewer(self) -> None:
+        if self.viewer is not None:
+            self.viewer.close()
+            self.viewer = None
 
     @staticmethod
     def _initial_info(source: Any) -> CameraInfo:
@@ -172,6 +205,10 @@ class CaptureService:
             thread.join(10.0)
         if self.denoise is not None:
             self.denoise.close()
+        viewer = self.viewer
+        self._close_viewer()
+        # the logger's final counters (after its queue was drained), for callers and benchmarks
+        self.viewer_status = viewer.status() if viewer is not None else None
         if self.publisher is not None:
             self.publisher.close()
             self.publisher = None
@@ -207,6 +244,8 @@ class CaptureService:
     def _on_state(self, camera: str, state: CameraState, info: CameraInfo | None) -> None:
         if self.publisher is not None and info is not None:
             self.publisher.publish_info(info, connected=state == "streaming")
+        if self.viewer is not None and info is not None:
+            self.viewer.submit_info(info.to_json(connected=state == "streaming"))
 
     def _dispatch(self) -> None:
         next_status = time.monotonic() + self.config.status_interval_s
@@ -232,8 +271,11 @@ class CaptureService:
                 last_rate = now
             if now >= next_status:
                 next_status = now + self.config.status_interval_s
+                status = self.status()
                 if self.publisher is not None:
-                    self.publisher.publish_status(self.status())
+                    self.publisher.publish_status(status)
+                if self.viewer is not None:
+                    self.viewer.submit_stats(status)
             if now >= next_stats:
                 next_stats = now + self.config.stats_interval_s
                 log.info("%s", self.stats_line())
@@ -257,6 +299,8 @@ class CaptureService:
             self._skew_ms.append(item.skew_ns / 1e6)
             if self.denoise is not None:
                 self.denoise.submit(item)
+            if self.viewer is not None:
+                self.viewer.submit_set(item)  # after publishing: never delays the topics
 
     def _publish_denoised(
         self, frame: Frame, depth: Any, set_id: int, t_sync_ns: int, t_ms: float
@@ -264,6 +308,9 @@ class CaptureService:
         pub, stage = self.publisher, self.denoise
         if pub is not None and stage is not None:
             pub.publish_denoised(frame, depth, set_id, t_sync_ns, stage.denoiser.model_id, t_ms)
+        viewer = self.viewer
+        if viewer is not None:
+            viewer.submit_denoised(frame, depth, set_id, t_sync_ns, t_ms)
 
     def _update_rates(self, dt: float) -> None:
         for m in self._metrics.values():
@@ -314,6 +361,7 @@ class CaptureService:
             },
             "denoiser": self.denoise.status() if self.denoise else {"enabled": False},
             "recorder": {"state": "off"},
+            "viewer": self.viewer.status() if self.viewer is not None else {"mode": "none"},
         }
 
     def stats_line(self) -> str:
@@ -330,6 +378,9 @@ class CaptureService:
             f"{cams} | sets {self._set_rate:4.1f}/s partial {sync.partial} dropped {self._sets_dropped}"
             f" | publish latency p50/p99 {lat_txt}"
         )
+        if self.viewer is not None:
+            v = self.viewer.counters
+            line += f" | viewer logged {v.logged} sets, dropped {v.dropped}"
         if self.denoise is not None:
             d = self.denoise.status()
             err = d["error_vs_truth"]

@@ -22,5 +22,14 @@ mock:
   seed: 0
   truth: false
   calibration: null    # the built-in H-frame calibration
+viewer:
+  mode: none           # spawn | connect | serve | save; `run --rerun MODE` overrides
+  target: null         # connect: rerun+http://HOST:PORT/proxy; spawn/serve: port; save: file
+  every_nth: 3         # log one set in three (10 sets/s at 30 fps)
+  bind: 127.0.0.1      # the viewer's gRPC server (spawn, serve): loopback only
+  memory_limit: 2GiB   # a spawned viewer drops its oldest data beyond this
+  server_memory_limit: 512MiB
+  queue_sets: 4        # sets waiting for the logging thread; the oldest is dropped beyond
+  cloud_step: 2        # point clouds from every 2nd pixel in each direction
 stats_interval_s: 5
 status_interval_s: 1

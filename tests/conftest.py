@@ -13,6 +13,10 @@ from pathlib import Path
 
 import pytest
 
+# Rerun collects usage analytics unless CI is set (its only switch below a user's own config;
+# see docs/viewer.md): tests and the services and viewers they start never send any.
+os.environ.setdefault("CI", "1")
+
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
