@@ -1,0 +1,117 @@
+"""Viewer cost: Rerun logging time per set, and the capture rate with logging off and on.
+
+The built-in mock rig (4 x 640x360 at 30 fps) runs in this process for `--seconds`, three
+times back to back in one run: viewer off, `--rerun save` at every_nth 3 (the default), and
+`--rerun save` at every_nth 1 (every set: the worst case). For each: frames published per
+camera per second, sets published / partial / dropped, process CPU in cores, and the logging
+thread's time per set (median, p90) with its logged / dropped counts, and the publish
+latency (frame arrival to publication, last 300 frames per camera).
+
+    python benchmarks/viewer.py --seconds 10 --out benchmarks/results/viewer.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+os.environ.setdefault("CI", "1")  # no Rerun analytics (docs/viewer.md)
+
+from capture_service.config import default_mock_config
+from capture_service.service import CaptureService
+from capture_service.viewer.sink import SinkSpec
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    return port if port != 7447 else free_port()
+
+
+def pct(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    ordered = sorted(values)
+    return round(ordered[min(len(ordered) - 1, int(q * len(ordered)))], 2)
+
+
+def one_run(seconds: float, every_nth: int | None, folder: Path) -> dict[str, Any]:
+    config = default_mock_config()
+    spec = SinkSpec("none")
+    rrd = folder / f"every{every_nth}.rrd"
+    if every_nth is not None:
+        config.viewer.every_nth = every_nth
+        spec = SinkSpec("save", str(rrd))
+    service = CaptureService(config, listen=[f"tcp/127.0.0.1:{free_port()}"], rerun=spec)
+    service.start()
+    logger = service.viewer
+    time.sleep(1.0)  # warm-up: clocks settle, render workers fill
+    published0 = {c: m.published for c, m in service._metrics.items()}
+    sets0 = service._sets_published
+    cpu0, t0 = time.process_time(), time.monotonic()
+    time.sleep(seconds)
+    cpu1, t1 = time.process_time(), time.monotonic()
+    published1 = {c: m.published for c, m in service._metrics.items()}
+    sets1 = service._sets_published
+    latency = [v for m in service._metrics.values() for v in m.latency_ms]
+    service.close()
+    wall = t1 - t0
+    result: dict[str, Any] = {
+        "viewer": "off" if every_nth is None else f"save, every_nth {every_nth}",
+        "fps_per_camera": {c: round((published1[c] - published0[c]) / wall, 2) for c in published0},
+        "sets_per_s": round((sets1 - sets0) / wall, 2),
+        "sets_partial": service.assembler.stats.partial,
+        "sets_dropped": service._sets_dropped,
+        "cores": round((cpu1 - cpu0) / wall, 3),
+        "publish_latency_ms_p50": pct(latency, 0.5),
+        "publish_latency_ms_p99": pct(latency, 0.99),
+    }
+    if logger is not None:
+        ms = list(logger.counters.log_ms)
+        result.update(
+            log_ms_per_set_p50=pct(ms, 0.5),
+            log_ms_per_set_p90=pct(ms, 0.9),
+            sets_logged=logger.counters.logged,
+            sets_dropped_by_logger=logger.counters.dropped,
+            logging_errors=logger.counters.errors,
+            rrd_mb_per_logged_set=round(
+                rrd.stat().st_size / 1e6 / max(1, logger.counters.logged), 2
+            ),
+        )
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = [one_run(args.seconds, n, Path(tmp)) for n in (None, 3, 1)]
+    report = {
+        "benchmark": "viewer",
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "python": platform.python_version(),
+        "seconds_per_run": args.seconds,
+        "runs": runs,
+    }
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
