@@ -158,7 +158,7 @@ class ViewerConfig(_Model):
         4, ge=1, description="Items waiting for the logging thread; the oldest is dropped beyond."
     )
     cloud_step: int = Field(
-        2, ge=1, le=16, description="Point clouds use every Nth pixel in both directions."
+        4, ge=1, le=16, description="Point clouds use every Nth pixel in both directions."
     )
 
 

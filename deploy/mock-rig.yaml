@@ -30,6 +30,6 @@ viewer:
   memory_limit: 2GiB   # a spawned viewer drops its oldest data beyond this
   server_memory_limit: 512MiB
   queue_sets: 4        # sets waiting for the logging thread; the oldest is dropped beyond
-  cloud_step: 2        # point clouds from every 2nd pixel in each direction
+  cloud_step: 4        # point clouds from every 4th pixel in each direction
 stats_interval_s: 5
 status_interval_s: 1

@@ -70,5 +70,6 @@ def rig_blueprint(rig: str, cameras: Sequence[str], denoised: bool = True) -> An
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline=paths.TIME_CAPTURE, state="collapsed"),
+        # follow the newest data: this is a live view
+        rrb.TimePanel(timeline=paths.TIME_CAPTURE, state="collapsed", play_state="following"),
     )

@@ -177,11 +177,12 @@ class RigLogger:
         t_sync_ns: int,
         t_denoise_ms: float | None = None,
     ) -> bool:
-        """Offer a denoised map. Logged for one set in every_nth, or every one when the denoiser
-        is slower than that."""
+        """Offer a denoised map. Logged for the sets that are logged raw, and for others only
+        when the denoiser skipped those (at most one in 2 x every_nth): a fast denoiser must not
+        double the logging load."""
         camera = frame.camera
         last = self._last_denoised.get(camera)
-        if not self.wants(set_id) and last is not None and set_id - last < self.every_nth:
+        if not self.wants(set_id) and last is not None and set_id - last < 2 * self.every_nth:
             return False
         self._last_denoised[camera] = set_id
         item = CameraFrame(camera, depth, frame.depth_scale, frame.ir)
@@ -389,6 +390,7 @@ class RigLogger:
         self._last_set = max(self._last_set, item.set_id)
         for frame in item.frames:
             self._log_camera(frame, "raw")
+            time.sleep(0)  # let the capture threads have the GIL between cameras
             if frame.offset_ms is not None:
                 path = paths.stat(self.rig, "sync_ms", f"offset/{frame.camera}")
                 rec.log(path, rr.Scalars(frame.offset_ms))
