@@ -160,8 +160,10 @@ class MockRigConfig(_Model):
 
 class DenoiserConfig(_Model):
     enabled: bool = Field(False, description="Denoise every set it can and publish depth/denoised.")
-    kind: Literal["onnx", "bilateral"] = Field(
-        "onnx", description="The network (onnx) or the classical bilateral filter."
+    kind: Literal["onnx", "bilateral", "realsense"] = Field(
+        "onnx",
+        description="The network (onnx), OpenCV's bilateral filter, or librealsense's spatial + "
+        "temporal filters (realsense).",
     )
     model: Path | None = Field(
         None, description="The .onnx model (its .json model card beside it)."

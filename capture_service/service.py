@@ -110,6 +110,10 @@ class CaptureService:
         dcfg = self.config.denoiser
         if dcfg.enabled and dcfg.kind == "bilateral":
             denoiser = BilateralDenoiser()
+        elif dcfg.enabled and dcfg.kind == "realsense":
+            from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser
+
+            denoiser = RealSenseFilterDenoiser()
         elif dcfg.enabled and dcfg.model is not None:
             cam = self.config.cameras[0]
             denoiser = Denoiser(

@@ -10,7 +10,7 @@ mock:
   truth: true
 denoiser:
   enabled: true
-  kind: onnx              # or bilateral (needs no model)
+  kind: onnx              # or bilateral, or realsense (librealsense's filters; no model)
   model: ../models/mock_supervised.onnx
   providers: [cpu]        # e.g. [tensorrt, cuda, cpu] on a GPU host
   threads: 1

@@ -38,3 +38,38 @@ def test_denoiser_config_kinds():
     assert ok.denoiser.kind == "bilateral"
     with pytest.raises(ConfigError, match=r"needs denoiser\.model"):
         parse_config("cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true}\n")
+
+
+def test_realsense_filters_keep_holes_and_reduce_the_error_against_truth():
+    from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser
+
+    rig = MockRig(default_mock_config())
+    den = RealSenseFilterDenoiser()
+    raw_err, den_err = [], []
+    for j in range(8):  # consecutive frames: the temporal filter builds up its history
+        for cam in rig.cameras[:2]:
+            shot = cam.capture(j)
+            out = den.denoise(shot.depth, 0.001, cam.name)
+            assert out.dtype == np.uint16 and np.array_equal(out == 0, shot.depth == 0)
+            if j >= 3:
+                valid = (shot.depth > 0) & (shot.truth > 0)
+                truth = shot.truth[valid].astype(np.float64)
+                raw_err.append(np.abs(shot.depth[valid] - truth).mean())
+                den_err.append(np.abs(out[valid] - truth).mean())
+    assert np.mean(den_err) < 0.95 * np.mean(raw_err)
+    # each camera has its own temporal history: cam3 is new to `den`, so its output does not
+    # depend on the frames cam0 and cam1 passed through; under cam0's history it does
+    fresh = RealSenseFilterDenoiser()
+    shot = rig.cameras[3].capture(0)
+    first = fresh.denoise(shot.depth, 0.001, "cam3")
+    np.testing.assert_array_equal(den.denoise(shot.depth, 0.001, "cam3"), first)
+    assert not np.array_equal(den.denoise(shot.depth, 0.001, "cam0"), first)
+    den.close()
+    fresh.close()
+
+
+def test_realsense_filters_in_the_config():
+    ok = parse_config(
+        "cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true, kind: realsense}\n"
+    )
+    assert ok.denoiser.kind == "realsense"

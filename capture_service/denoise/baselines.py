@@ -23,7 +23,9 @@ class BilateralDenoiser:
         self.model_id = f"bilateral-d{diameter}-{sigma_depth_m:g}m-{sigma_space_px:g}px"
         self.providers = ["opencv"]
 
-    def denoise(self, depth: npt.NDArray[np.uint16], depth_scale: float) -> npt.NDArray[np.uint16]:
+    def denoise(
+        self, depth: npt.NDArray[np.uint16], depth_scale: float, camera: str = ""
+    ) -> npt.NDArray[np.uint16]:
         if depth.dtype != np.uint16 or depth.ndim != 2:
             raise ValueError(
                 f"depth must be a (H, W) uint16 image, got {depth.dtype} {depth.shape}"

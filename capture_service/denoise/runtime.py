@@ -150,9 +150,11 @@ class Denoiser:
         out = np.clip(out, lo, hi) * mask
         return out if depth_m.ndim == 4 else out[0, 0]
 
-    def denoise(self, depth: npt.NDArray[np.uint16], depth_scale: float) -> npt.NDArray[np.uint16]:
+    def denoise(
+        self, depth: npt.NDArray[np.uint16], depth_scale: float, camera: str = ""
+    ) -> npt.NDArray[np.uint16]:
         """A z16 depth map `(H, W)` in units of `depth_scale` metres -> denoised z16 `(H, W)`,
-        zero exactly where the input is zero."""
+        zero exactly where the input is zero. The network keeps no state: `camera` is unused."""
         if depth.dtype != np.uint16 or depth.ndim != 2:
             raise ValueError(
                 f"depth must be a (H, W) uint16 image, got {depth.dtype} {depth.shape}"

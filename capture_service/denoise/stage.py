@@ -33,8 +33,10 @@ class DepthDenoiser(Protocol):
     providers: list[str]
 
     def denoise(
-        self, depth: npt.NDArray[np.uint16], depth_scale: float
-    ) -> npt.NDArray[np.uint16]: ...
+        self, depth: npt.NDArray[np.uint16], depth_scale: float, camera: str = ""
+    ) -> npt.NDArray[np.uint16]:
+        """Denoised z16 depth, zero exactly where `depth` is; `camera` keys temporal state."""
+        ...
 
 
 PublishDenoised = Callable[[Frame, npt.NDArray[np.uint16], int, int, float], None]
@@ -131,7 +133,7 @@ class DenoiseStage:
 
     def _denoise_frame(self, frame: Frame, fs: FrameSet) -> None:
         t0 = time.perf_counter()
-        denoised = self.denoiser.denoise(frame.depth, frame.depth_scale)
+        denoised = self.denoiser.denoise(frame.depth, frame.depth_scale, frame.camera)
         t_ms = 1000 * (time.perf_counter() - t0)
         self._publish(frame, denoised, fs.set_id, fs.t_sync_ns, t_ms)
         self.stats.frames_done += 1

@@ -73,7 +73,7 @@ class DenoiseWorker:
         meta = decode_attachment(sample.attachment.to_bytes())
         depth = decode_image(sample.payload.to_bytes(), meta)
         t0 = time.perf_counter()
-        denoised = self.denoiser.denoise(depth, float(meta["depth_scale"]))
+        denoised = self.denoiser.denoise(depth, float(meta["depth_scale"]), str(meta["camera"]))
         t_ms = 1000 * (time.perf_counter() - t0)
         out_key = key[: -len("/raw")] + "/denoised"
         pub = self._publishers.get(out_key)
