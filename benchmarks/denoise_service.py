@@ -1,0 +1,168 @@
+"""Denoising in the running service: raw publish -> denoised publish latency, and the rates.
+
+For each denoiser the service runs in its own process on the mock rig (4 cameras, 640x360 at
+30 fps) for N seconds, and a subscriber in this process receives raw and denoised depth. A
+denoised frame's latency is its `t_pub_ns` minus that of the raw frame it came from (same
+camera and set); "from capture" adds the time from the set's capture to the raw publish.
+Both are host wall-clock times of one machine.
+
+    python benchmarks/denoise_service.py --seconds 20 --out benchmarks/results/denoise_service.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from capture_service.client import CaptureClient, ImageMessage  # noqa: E402
+
+MODEL = ROOT / "models" / "mock_supervised.onnx"
+
+CONFIG = """
+rig: mock
+zenoh: {{listen: ['{listen}'], connect: ['{connect}']}}
+cameras:
+  - {{name: cam0, serial: MOCK00000000, sync_role: master}}
+  - {{name: cam1, serial: MOCK00000001, sync_role: slave}}
+  - {{name: cam2, serial: MOCK00000002, sync_role: slave}}
+  - {{name: cam3, serial: MOCK00000003, sync_role: slave}}
+denoiser: {denoiser}
+"""
+
+CASES = {
+    "bilateral (OpenCV), 1 worker": "{enabled: true, kind: bilateral}",
+    "librealsense spatial + temporal, 1 worker": "{enabled: true, kind: realsense}",
+    "network (onnxruntime CPU), 1 worker": f"{{enabled: true, kind: onnx, model: '{MODEL}'}}",
+    "network (onnxruntime CPU), 2 workers": (
+        f"{{enabled: true, kind: onnx, model: '{MODEL}', workers: 2}}"
+    ),
+}
+
+
+def free_port() -> int:
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port != 7447:
+            return port
+
+
+def pct(values: list[float], q: float) -> float | None:
+    return round(float(np.percentile(values, q)), 1) if values else None
+
+
+def run_case(denoiser: str, seconds: float) -> dict[str, object]:
+    client_port, service_port = free_port(), free_port()
+    ep = lambda p: f"tcp/127.0.0.1:{p}"  # noqa: E731
+    raw_pub: dict[tuple[str, int], tuple[int, int]] = {}  # (camera, set) -> (t_pub, t_sync)
+    denoised: list[dict] = []
+    counts: dict[str, int] = defaultdict(int)
+    with tempfile.TemporaryDirectory() as tmp, CaptureClient(
+        listen=[ep(client_port)], connect=[]
+    ) as client:
+        cfg = Path(tmp) / "rig.yaml"
+        cfg.write_text(
+            CONFIG.format(listen=ep(service_port), connect=ep(client_port), denoiser=denoiser)
+        )
+        stream = client.subscribe("capture/mock/*/depth/*", buffer=1024)
+        stop = threading.Event()
+
+        def drain() -> None:
+            while not stop.is_set():
+                msg = stream.get(timeout=0.1)
+                if not isinstance(msg, ImageMessage):
+                    continue
+                m = msg.meta
+                if m["stage"] == "raw":
+                    raw_pub[(m["camera"], m["set"])] = (m["t_pub_ns"], m["t_sync_ns"])
+                    counts["raw"] += 1
+                elif m["stage"] == "denoised":
+                    denoised.append(m)
+
+        thread = threading.Thread(target=drain, daemon=True)
+        thread.start()
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "capture_service", "run", "--config", str(cfg)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        # measure a steady state: after the first denoised frame, for `seconds`
+        deadline = time.monotonic() + 60
+        while not denoised and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        start_raw, start_den, t0 = counts["raw"], len(denoised), time.monotonic()
+        time.sleep(seconds)
+        window = time.monotonic() - t0
+        end_raw, end_den = counts["raw"], len(denoised)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        time.sleep(0.5)
+        stop.set()
+        thread.join(5)
+    if proc.returncode != 0:
+        raise RuntimeError(f"service failed: {err[-2000:]}")
+    steady = denoised[start_den:end_den]
+    after_raw, after_capture, inference = [], [], []
+    for m in steady:
+        raw = raw_pub.get((m["camera"], m["set"]))
+        if raw is None:
+            continue
+        after_raw.append((m["t_pub_ns"] - raw[0]) / 1e6)
+        after_capture.append((m["t_pub_ns"] - raw[1]) / 1e6)
+        inference.append(float(m["t_denoise_ms"]))
+    per_camera = len(steady) / window / 4
+    return {
+        "seconds": round(window, 1),
+        "raw_fps_per_camera": round((end_raw - start_raw) / window / 4, 1),
+        "denoised_fps_per_camera": round(per_camera, 2),
+        "denoised_frames": len(steady),
+        "raw_to_denoised_ms": {"p50": pct(after_raw, 50), "p90": pct(after_raw, 90)},
+        "capture_to_denoised_ms": {"p50": pct(after_capture, 50), "p90": pct(after_capture, 90)},
+        "denoise_call_ms": {"p50": pct(inference, 50), "p90": pct(inference, 90)},
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args()
+    results = {}
+    for name, denoiser in CASES.items():
+        print(f"{name} ...", file=sys.stderr, flush=True)
+        results[name] = run_case(denoiser, args.seconds)
+        print(json.dumps(results[name]), file=sys.stderr, flush=True)
+    report = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
+        "date": time.strftime("%Y-%m-%d"),
+        "rig": "mock, 4 cameras, 640x360 @ 30 fps",
+        "cases": results,
+    }
+    text = json.dumps(report, indent=2)
+    if args.out:
+        args.out.write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
