@@ -54,9 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", type=Path, metavar="FILE", help="service config (YAML)")
     run.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     run.add_argument(
-        "--mock",
+        "--attached",
         action="store_true",
-        help="run the mock rig even when RealSense cameras are attached (no --config only)",
+        help="without --config: run every attached RealSense camera instead of the mock rig",
     )
     run.add_argument("--truth", action="store_true", help="mock rig: also publish the clean depth")
     run.add_argument(
@@ -237,10 +237,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         from capture_service.sources.realsense import attached_rig_config
 
-        attached = None if args.mock else attached_rig_config()
+        attached = attached_rig_config() if args.attached else None
         if attached is None:
+            if args.attached:
+                raise UserError(
+                    "--attached: no RealSense camera attached (`capture-service devices` says "
+                    "more); run without --attached for the mock rig"
+                )
             config = default_mock_config()
-            log.debug("no RealSense camera attached: running the mock rig")
         else:
             config = attached
             log.info("running the %d attached RealSense cameras", len(config.cameras))
@@ -258,8 +262,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         rerun=rerun,
     )
     _install_stop_handlers(service.stop)
-    service.start()
     try:
+        service.start()
         service.wait(args.duration)
     finally:
         service.close()

@@ -72,6 +72,7 @@ class CameraInfo:
     backend: Backend
     device_name: str = "Intel RealSense D415"
     usb_type: str = ""  # USB descriptor of the link ("3.2"), empty when not on USB
+    recording: str = ""  # backend replay: the file the frames are played from
 
     def to_json(self, connected: bool = True) -> dict[str, Any]:
         return {
@@ -88,6 +89,7 @@ class CameraInfo:
             "firmware": self.firmware,
             "backend": self.backend,
             "usb_type": self.usb_type,
+            "recording": self.recording,
             "connected": connected,
         }
 

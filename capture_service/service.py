@@ -227,6 +227,8 @@ class CaptureService:
             self.publisher = None
         if self.session is not None and not self.session.is_closed():
             self.session.close()
+        if not self._started_ns:
+            return  # start() failed before anything ran: nothing to report
         log.info(
             "stopped: %d sets published (%d complete, %d partial), %d dropped; frames %s",
             self._sets_published,
@@ -273,8 +275,9 @@ class CaptureService:
             self.sync_monitor.reset(camera)
         if self.publisher is not None and info is not None:
             self.publisher.publish_info(info, connected=state == "streaming")
-        if self.viewer is not None and info is not None:
-            self.viewer.submit_info(info.to_json(connected=state == "streaming"))
+        viewer = self.viewer  # read once: close() may clear it from another thread
+        if viewer is not None and info is not None:
+            viewer.submit_info(info.to_json(connected=state == "streaming"))
         if state == "finished" and all(r.state == "finished" for r in self.readers):
             log.info("every recording has played to its end; stopping")
             self._stop.set()
@@ -307,8 +310,9 @@ class CaptureService:
                 status = self.status()
                 if self.publisher is not None:
                     self.publisher.publish_status(status)
-                if self.viewer is not None:
-                    self.viewer.submit_stats(status)
+                viewer = self.viewer
+                if viewer is not None:
+                    viewer.submit_stats(status)
             if now >= next_stats:
                 next_stats = now + self.config.stats_interval_s
                 log.info("%s", self.stats_line())
@@ -332,8 +336,9 @@ class CaptureService:
             self._skew_ms.append(item.skew_ns / 1e6)
             if self.denoise is not None:
                 self.denoise.submit(item)
-            if self.viewer is not None:
-                self.viewer.submit_set(item)  # after publishing: never delays the topics
+            viewer = self.viewer
+            if viewer is not None:
+                viewer.submit_set(item)  # after publishing: never delays the topics
 
     def _publish_denoised(
         self, frame: Frame, depth: Any, set_id: int, t_sync_ns: int, t_ms: float
@@ -395,7 +400,7 @@ class CaptureService:
             "sync": self._sync_report,
             "denoiser": self.denoise.status() if self.denoise else {"enabled": False},
             "recorder": {"state": "off"},
-            "viewer": self.viewer.status() if self.viewer is not None else {"mode": "none"},
+            "viewer": viewer.status() if (viewer := self.viewer) is not None else {"mode": "none"},
         }
 
     def stats_line(self) -> str:

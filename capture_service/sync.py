@@ -193,7 +193,7 @@ class SyncMonitor:
         roles: dict[str, str],
         period_ns: int,
         tolerance_ns: int,
-        window: int = 900,
+        window: int | None = None,
     ) -> None:
         masters = [name for name, role in roles.items() if role == "master"]
         self.reference = masters[0] if masters else next(iter(roles))
@@ -202,6 +202,8 @@ class SyncMonitor:
         self.tolerance_ns = tolerance_ns
         self._lock = threading.Lock()
         self._ref_ns: int | None = None
+        # 30 s of frames at any rate, so the 20 s drift span always fits
+        window = window or max(900, -(-30 * 10**9 // period_ns))
         self._tracks = {
             name: _Track(deque(maxlen=window)) for name in roles if name != self.reference
         }

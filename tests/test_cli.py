@@ -117,3 +117,12 @@ def test_invalid_zenoh_config_file_is_one_line(tmp_path):
     assert len(lines) == 1 and lines[0].startswith(
         f"capture-service: error: {bad}: invalid Zenoh config"
     )
+
+
+def test_run_attached_without_cameras_says_so():
+    result = run_cli("run", "--attached", "--duration", "1")
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        "capture-service: error: --attached: no RealSense camera attached (`capture-service "
+        "devices` says more); run without --attached for the mock rig"
+    ]

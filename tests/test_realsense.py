@@ -24,6 +24,7 @@ from capture_service.config import CameraConfig, ServiceConfig, parse_config
 from capture_service.errors import DeviceError, UserError
 from capture_service.frames import Frame, FrameSet
 from capture_service.sources import CameraReader, create_sources
+from capture_service.sources.base import DeviceLost
 from capture_service.sources.realsense.camera import RealSenseCamera
 from capture_service.sources.realsense.devices import describe
 from capture_service.sources.realsense.sdk import load_sdk
@@ -102,7 +103,7 @@ def test_injected_frames_arrive_intact_in_framesets(fakes):
     # the sync option was set before streaming began: master 1, slaves 2; high accuracy preset
     assert [f.sync_mode_at_first_frame for f in fakes] == [1, 2, 2, 2]
     assert all(f.preset_at_first_frame == 3 for f in fakes)
-    for s in collect.complete()[2:]:
+    for index, s in enumerate(collect.complete()):
         numbers = {f.frame_number for f in s.frames.values()}
         assert len(numbers) == 1, "the captures of one trigger share a set"
         for i, fake in enumerate(fakes):
@@ -113,7 +114,8 @@ def test_injected_frames_arrive_intact_in_framesets(fakes):
             # the sensor timestamp metadata, in the camera's own clock
             assert frame.t_device_ns == round(fake.t_ms(n) * 1000) * 1000
             assert frame.depth_scale == pytest.approx(0.001)
-        assert s.skew_ns < 5_000_000  # four different device clocks, aligned to the host
+        if index >= 30:  # four device clocks mapped to the host, once the mapping settled
+            assert s.skew_ns < 5_000_000
 
 
 def test_camera_info_comes_from_the_device(fakes):
@@ -369,12 +371,16 @@ def test_a_recording_plays_back_byte_identical_through_the_service(tmp_path, ser
     with CaptureClient(listen=[endpoint(client_port)], connect=[]) as client:
         depth = client.subscribe("capture/replayed/cam0/depth/raw", buffer=256)
         ir = client.subscribe("capture/replayed/cam0/ir", buffer=256)
+        infos = client.subscribe("capture/replayed/cam0/info", buffer=16)
         proc = service_process("run", "--config", str(config))
         assert proc.wait(30) == 0, proc.output
         received: list[ImageMessage] = []
         while (msg := depth.get(timeout=0.5)) is not None:
             if isinstance(msg, ImageMessage):
                 received.append(msg)
+        info_seen = []
+        while (msg := infos.get(timeout=0.1)) is not None:
+            info_seen.append(msg.data)  # type: ignore[union-attr]
         while (msg := ir.get(timeout=0.1)) is not None:
             # infrared k travels with depth k (a playback pipeline can pair it with k-1)
             assert isinstance(msg, ImageMessage)
@@ -382,6 +388,8 @@ def test_a_recording_plays_back_byte_identical_through_the_service(tmp_path, ser
                 msg.image, ir_pattern(SERIALS[0], msg.meta["frame"], 640, 360)
             )
     assert "played to its end" in proc.output
+    assert info_seen and info_seen[0]["backend"] == "replay"
+    assert info_seen[0]["recording"] == "cam0.db3" and info_seen[0]["serial"] == SERIALS[0]
     numbers = [m.meta["frame"] for m in received]
     assert numbers == sorted(set(numbers)), "no repeated frames"
     assert len(received) >= 0.8 * result.depth_frames
@@ -426,3 +434,117 @@ def test_a_rig_of_the_attached_cameras_is_the_default():
     ]
     single = rig_config_for(["7"])
     assert single is not None and single.cameras[0].sync_role == "none"
+
+
+def _single(fake: FakeD415, timeout_s: float = 0.3) -> RealSenseCamera:
+    return create_sources(rig_config(1, timeout_s=timeout_s), FakeDirectory([fake]))[0]  # type: ignore[return-value]
+
+
+def _inject_half(fake: FakeD415, kind: str, number: int, pixels: np.ndarray) -> None:
+    rs = load_sdk()
+    fake._keep.append(pixels)
+    f = rs.software_video_frame()
+    f.pixels, f.stride, f.bpp = pixels, pixels.shape[1] * pixels.itemsize, pixels.itemsize
+    f.timestamp, f.frame_number = float(number), number
+    f.domain = rs.timestamp_domain.hardware_clock
+    f.profile = fake.profiles[(kind, 640, 360, 30)].as_video_stream_profile()
+    fake.sensor.on_video_frame(f)
+
+
+def test_a_restarted_counter_never_pairs_halves_of_different_captures():
+    fake = FakeD415(SERIALS[0])
+    camera = _single(fake)
+    threading.Timer(0.3, lambda: fake.inject(1)).start()  # the frame connect() waits for
+    try:
+        camera.connect()
+        assert camera.read(1.0).frame_number == 1
+        for n in range(2, 51):
+            fake.inject(n)
+            assert camera.read(1.0).frame_number == n
+        # infrared 51 comes, its depth is lost; then the device restarts and counts from 1
+        _inject_half(fake, "ir", 51, np.zeros((360, 640), np.uint8))
+        frames = []
+        for n in range(1, 56):
+            fake.inject(n)
+            frames.append(camera.read(1.0))
+    finally:
+        camera.disconnect()
+        fake.close()
+    assert [f.frame_number for f in frames] == list(range(1, 56))
+    for frame in frames:  # infrared 51 is the new capture's, not the stale half
+        np.testing.assert_array_equal(
+            frame.ir, ir_pattern(SERIALS[0], frame.frame_number, 640, 360)
+        )
+        np.testing.assert_array_equal(
+            frame.depth, depth_pattern(SERIALS[0], frame.frame_number, 640, 360)
+        )
+
+
+def test_frames_without_their_partner_still_time_out():
+    fake = FakeD415(SERIALS[0])
+    camera = _single(fake)
+    fake.start()
+    try:
+        camera.connect()
+        camera.read(1.0)
+        fake.pause()
+        time.sleep(0.1)
+        rs = load_sdk()
+        stop = threading.Event()
+
+        def depth_only() -> None:  # the IR half has stopped coming, depth has not
+            n = 10_000
+            while not stop.is_set():
+                n += 1
+                f = rs.software_video_frame()
+                px = depth_pattern(SERIALS[0], n, 640, 360)
+                fake._keep.append(px)
+                f.pixels, f.stride, f.bpp = px, 1280, 2
+                f.timestamp, f.frame_number = float(n), n
+                f.domain = rs.timestamp_domain.hardware_clock
+                f.profile = fake.profiles[("depth", 640, 360, 30)].as_video_stream_profile()
+                fake.sensor.on_video_frame(f)
+                time.sleep(1 / 30)
+
+        thread = threading.Thread(target=depth_only, daemon=True)
+        thread.start()
+        t0 = time.monotonic()
+        with pytest.raises(DeviceLost, match="no complete depth"):
+            while True:
+                camera.read(0.5)
+        assert time.monotonic() - t0 < 2.0
+        stop.set()
+        thread.join(2)
+    finally:
+        camera.disconnect()
+        fake.close()
+
+
+class _FlakyDirectory(FakeDirectory):
+    def __init__(self, fakes: list[FakeD415]) -> None:
+        super().__init__(fakes)
+        self.failures = 0
+
+    def find(self, serial: str):  # type: ignore[no-untyped-def]
+        if self.failures > 0:
+            self.failures -= 1
+            raise RuntimeError("usb enumeration failed")
+        return super().find(serial)
+
+
+def test_an_unexpected_error_while_connecting_is_retried_not_fatal(caplog):
+    fake = FakeD415(SERIALS[0])
+    directory = _FlakyDirectory([fake])
+    camera = create_sources(rig_config(1), directory)[0]
+    directory.failures = 2
+    frames: list[Frame] = []
+    reader = CameraReader(camera, frames.append, retry_initial_s=0.05)
+    fake.start()
+    reader.start()
+    try:
+        assert wait_until(lambda: len(frames) >= 5, 5)
+    finally:
+        reader.stop()
+        fake.close()
+    assert reader.errors == 2 and reader.state == "stopped" and not reader.alive
+    assert sum("connecting failed" in r.message for r in caplog.records) == 2

@@ -162,8 +162,16 @@ class CameraReader:
         while not self._stop.is_set():
             try:
                 self.info = self.source.connect()
-            except DeviceUnavailable as exc:
-                log.debug("%s: not available (%s); retrying in %.2f s", name, exc, delay)
+            except SourceFinished as exc:
+                log.info("%s: %s", name, exc)
+                self._set_state("finished")
+                return
+            except Exception as exc:  # never let a backend error end the camera for good
+                if not isinstance(exc, DeviceUnavailable):
+                    self.errors += 1
+                    log.exception("%s: connecting failed; retrying in %.2f s", name, delay)
+                else:
+                    log.debug("%s: not available (%s); retrying in %.2f s", name, exc, delay)
                 self.source.wait_before_retry(delay, self._stop)
                 delay = min(delay * 2, self._retry_max_s)
                 continue
@@ -172,8 +180,8 @@ class CameraReader:
                 log.info("%s: reconnected", name)
             first = False
             delay = self._retry_initial_s
-            self._set_state("streaming")
             try:
+                self._set_state("streaming")
                 while not self._stop.is_set():
                     frame = self.source.read(self._frame_timeout_s)
                     self._on_frame(frame)

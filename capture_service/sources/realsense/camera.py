@@ -41,6 +41,8 @@ log = logging.getLogger(__name__)
 
 SYNC_MODES = {"none": 0, "master": 1, "slave": 2}  # the D415's inter_cam_sync_mode values
 _POLL_MS = 100
+# a frame number this close below the last one is a repeat; further below, a restart
+_REPEAT_WINDOW = 3
 # after this many failed tries in a row, wait this long (or for a device change) between tries
 _SLOW_RETRY_S = 10.0
 
@@ -109,6 +111,7 @@ class RealSenseCamera(CameraSource):
         self._clock = GlobalClock()
         self._depth_scale = cam.realsense.depth_units
         self.failures = 0  # failed connection attempts in a row
+        self._reset_done = False
         self.hardware_resets = 0
         self.unpaired = 0  # frames whose partner never came
         self.repeated = 0  # frames delivered twice (playback)
@@ -224,7 +227,11 @@ class RealSenseCamera(CameraSource):
             backend=self.backend,
             device_name=desc.name,
             usb_type=desc.usb_type,
+            recording=self._recording_name(),
         )
+
+    def _recording_name(self) -> str:
+        return ""
 
     def _scale_of(self, sensor: Any) -> float:
         rs = self._rs
@@ -300,26 +307,31 @@ class RealSenseCamera(CameraSource):
         self._generation = self._directory.generation()
         device = self._open_device()
         attempts = self.cam.realsense.open_attempts
-        if self.failures == attempts - 1 and attempts > 1:
-            self._hardware_reset(device)
-            device = self._open_device()
         try:
+            if self.failures == attempts - 1 and attempts > 1 and not self._reset_done:
+                self._reset_done = True  # once per run of failures
+                self._hardware_reset(device)
+                device = self._open_device()
             self._start(device)
             self._first = self._next_frame(max(3 * self.frame_timeout_s, 1.0))
-        except (RuntimeError, DeviceLost) as exc:
+        except (RuntimeError, LookupError, DeviceLost, DeviceError, DeviceUnavailable) as exc:
+            # DeviceError: it came back in a state we cannot use (a USB 2 port, say); keep trying
             self.disconnect()
             self.failures += 1
-            if self.failures == attempts:
+            if self.failures == attempts or isinstance(exc, DeviceError):
                 log.warning(
-                    "%s: could not start streaming in %d attempts (%s); retrying when a device "
-                    "is plugged in, and every %.0f s",
+                    "%s: could not start streaming (%s); retrying when a device is plugged in, "
+                    "and every %.0f s",
                     self.name,
-                    attempts,
                     exc,
                     _SLOW_RETRY_S,
                 )
             raise DeviceUnavailable(f"cannot start streaming: {exc}") from exc
+        except BaseException:
+            self.disconnect()  # never leave the sensor streaming behind an error
+            raise
         self.failures = 0
+        self._reset_done = False
         return self.info
 
     def _start(self, device: Any) -> None:
@@ -375,6 +387,11 @@ class RealSenseCamera(CameraSource):
             frame = self._take(sdk_frame)
             if frame is not None:
                 return frame
+            if time.monotonic() >= deadline:  # frames come, but no complete capture
+                raise DeviceLost(
+                    f"no complete depth + infrared pair for {timeout_s:.1f} s "
+                    f"({self.unpaired} unpaired, {self.repeated} repeated frames)"
+                )
 
     def _check_alive(self, timeout_s: float, deadline: float) -> None:
         generation = self._directory.generation()
@@ -397,11 +414,12 @@ class RealSenseCamera(CameraSource):
             return None
         number = int(f.get_frame_number())
         if self._last_number is not None and number <= self._last_number:
-            if number < self._last_number - 300:
-                self._last_number = None  # the counter restarted (device reset, looped file)
-            else:
-                self.repeated += 1
+            if number > self._last_number - _REPEAT_WINDOW:
+                self.repeated += 1  # a playback delivering a frame again
                 return None
+            # the counter restarted (device reset, looped file): halves before it are stale
+            self._last_number = None
+            self._pending.clear()
         pixels = np.asanyarray(f.get_data()).copy()  # the SDK recycles its buffer
         half = _Half(pixels, self._device_time_ns(f), self._global_time_ns(f), t_host)
         slot = self._pending.setdefault(number, {})
@@ -469,9 +487,12 @@ class RealSenseCamera(CameraSource):
 
 
 class RealSensePlayback(RealSenseCamera):
-    """A librealsense recording (.db3) played through the same code as a live camera."""
+    """A librealsense recording (.db3) played through the same code as a live camera.
 
-    backend: Backend = "realsense-playback"
+    Its camera info says backend `replay` (the contract's word for recorded frames) and names
+    the file in `recording`."""
+
+    backend: Backend = "replay"
 
     def __init__(self, cam: CameraConfig, T_rig_camera: npt.NDArray[np.float64]) -> None:
         assert cam.realsense.file is not None  # the config validator requires it
@@ -515,6 +536,12 @@ class RealSensePlayback(RealSenseCamera):
 
     def configure(self, device: Any, sensor: Any) -> None:
         pass  # a recording plays as it was recorded
+
+    def _recording_name(self) -> str:
+        return self._file.name
+
+    def _hardware_reset(self, device: Any) -> None:
+        pass  # a file has no hardware
 
     def _open_device(self) -> Any:
         device = self._load()

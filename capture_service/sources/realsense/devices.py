@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from capture_service.sources.realsense.sdk import load_sdk
+
+log = logging.getLogger(__name__)
 
 # USB descriptors librealsense reports for a link slower than SuperSpeed
 _USB2 = ("2.0", "2.1", "1.1")
@@ -127,17 +130,20 @@ class ContextDirectory:
             self._generation += 1
             self._changed.notify_all()
 
-    def _devices(self) -> list[Any]:
-        return list(self._ctx.query_devices())
+    def _devices(self) -> list[tuple[str, Any]]:
+        found = []
+        try:
+            for dev in self._ctx.query_devices():
+                found.append((camera_info(dev, "serial_number"), dev))
+        except RuntimeError as exc:  # a device went away while we looked
+            log.debug("listing devices: %s", exc)
+        return found
 
     def find(self, serial: str) -> Any | None:
-        for dev in self._devices():
-            if camera_info(dev, "serial_number") == serial:
-                return dev
-        return None
+        return next((dev for s, dev in self._devices() if s == serial), None)
 
     def serials(self) -> list[str]:
-        return [camera_info(dev, "serial_number") for dev in self._devices()]
+        return [s for s, _ in self._devices()]
 
     def generation(self) -> int:
         with self._changed:
