@@ -54,8 +54,6 @@ def record_raw(
         raise UserError(f"{out} exists; remove it or pass --overwrite")
     if not out.parent.is_dir():
         raise UserError(f"{out.parent}: no such folder; create it first")
-    if out.exists():
-        out.unlink()
     rs = load_sdk()
     directory = directory or ContextDirectory()
     camera = RealSenseCamera(cam, np.eye(4), directory)  # checks serial, mode and options
@@ -63,17 +61,22 @@ def record_raw(
     if device is None:
         raise UserError(f"camera {cam.name}: serial {cam.serial} went away")
     camera.configure(device, stereo_sensor(device))
+    if out.exists():  # --overwrite, and the camera is there to record
+        out.unlink()
     stop = stop or threading.Event()
     recorder = rs.recorder(str(out), device)
     sensor = stereo_sensor(recorder)
     depth, ir = camera.stream_profiles(sensor, describe(device))
     queue = rs.frame_queue(64, keep_frames=False)
     counts = {"depth": 0, "ir": 0}
-    sensor.open([depth, ir])
-    sensor.start(queue)
     started = time.monotonic()
     next_report = started + 1.0
+    opened = streaming = False
     try:
+        sensor.open([depth, ir])
+        opened = True
+        sensor.start(queue)
+        streaming = True
         while not stop.is_set():
             elapsed = time.monotonic() - started
             if duration_s is not None and elapsed >= duration_s:
@@ -86,8 +89,10 @@ def record_raw(
                 next_report += 1.0
                 progress(counts["depth"], elapsed)
     finally:
-        sensor.stop()
-        sensor.close()
+        if streaming:
+            sensor.stop()
+        if opened:
+            sensor.close()
         del sensor, recorder  # the file is complete once the recorder is released
     seconds = time.monotonic() - started
     log.info(
