@@ -3,10 +3,12 @@ Rerun's own reader (entities, frame counts, depth equal to what Zenoh subscriber
 
 from __future__ import annotations
 
+import logging
 import subprocess
 import sys
 import threading
 import time
+import warnings
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -37,7 +39,10 @@ def read_rrd(path: Path) -> dict[str, dict[str, Any]]:
     import rerun as rr
 
     out: dict[str, dict[str, Any]] = defaultdict(lambda: {"static": set(), "rows": []})
-    for chunk in rr.chunk.RrdReader(str(path)).stream().to_chunks():
+    with warnings.catch_warnings():  # save writes no footer (docs/viewer.md, Memory)
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = rr.chunk.RrdReader(str(path))
+    for chunk in reader.stream().to_chunks():
         rb = chunk.to_record_batch()
         entry = out[chunk.entity_path]
         if chunk.is_static:
@@ -158,33 +163,36 @@ def test_full_queue_drops_and_counts_instead_of_blocking(tmp_path):
 
     config = ViewerConfig(every_nth=1, queue_sets=4)
     logger = RigLogger("rig", SinkSpec("save", str(tmp_path / "q.rrd")), config, ["cam0"])
+    busy = threading.Event()  # the logging thread is inside set 0
     release = threading.Event()
     real_log_item = logger._log_item
     calls = []
 
-    def slow_log_item(item):
+    def blocking_log_item(item):
         calls.append(item.set_id)
-        if item.set_id == 1:
+        if item.set_id == 0:
+            busy.set()
+            assert release.wait(10)
+        if item.set_id == 38:
             raise RuntimeError("a broken frame")  # counted, the thread carries on
-        release.wait(10)
         real_log_item(item)
 
-    logger._log_item = slow_log_item  # type: ignore[method-assign]
+    logger._log_item = blocking_log_item  # type: ignore[method-assign]
     try:
         assert logger.submit_set(_tiny_set(0))
-        time.sleep(0.2)  # set 0 is now being logged, blocked
+        assert busy.wait(10)  # set 0 has left the queue and is being logged, blocked
         t0 = time.perf_counter()
         for set_id in range(1, 41):
-            logger.submit_set(_tiny_set(set_id))
+            assert logger.submit_set(_tiny_set(set_id))
         assert time.perf_counter() - t0 < 0.5  # producers never wait for the viewer
         assert logger.counters.dropped == 40 - config.queue_sets
+        assert calls == [0]
     finally:
         release.set()
         logger.close()
-    # set 0 and the newest four sets got through; the oldest waiting ones were dropped
+    # set 0 and the newest four sets reached the logging thread; the oldest waiting were dropped
     assert calls == [0, 37, 38, 39, 40]
-    assert logger.counters.logged == 5
-    assert logger.counters.errors == 0
+    assert (logger.counters.logged, logger.counters.errors) == (4, 1)
     assert logger.status()["dropped"] == 36
 
 
@@ -201,12 +209,145 @@ def test_errors_in_the_logging_thread_are_counted(tmp_path):
         real_log_item(item)
 
     logger._log_item = flaky  # type: ignore[method-assign]
-    for set_id in range(6):
+    for set_id in range(6):  # three sets offered: the queue (4) never drops one
         logger.submit_set(_tiny_set(set_id))
-        time.sleep(0.05)
     logger.close()
     c = logger.counters
     assert (c.logged, c.errors, c.skipped) == (2, 1, 3)
+
+
+def test_close_warns_once_and_disconnects_when_the_flush_fails(tmp_path, caplog):
+    """A viewer that went away makes the SDK's flush raise: one warning, no traceback, and the
+    sink is closed all the same."""
+    from capture_service.viewer.rerun_log import RigLogger
+
+    logger = RigLogger("rig", SinkSpec("save", str(tmp_path / "c.rrd")), ViewerConfig(), ["cam0"])
+    rec = logger.recording
+    real_disconnect = rec.disconnect
+    calls: list[Any] = []
+
+    def failing_flush(*, timeout_sec: float) -> None:
+        calls.append(("flush", timeout_sec))
+        raise RuntimeError("gRPC has been unable to connect for 6s")
+
+    def disconnect() -> None:
+        calls.append("disconnect")
+        real_disconnect()
+
+    rec.flush = failing_flush  # type: ignore[method-assign]
+    rec.disconnect = disconnect  # type: ignore[method-assign]
+    with caplog.at_level("INFO", logger="capture_service.viewer"):
+        logger.close(timeout_s=3.0)
+    assert calls == [("flush", 3.0), "disconnect"]
+    problems = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(problems) == 1
+    assert problems[0].levelno == logging.WARNING and problems[0].exc_info is None
+    assert "unable to connect" in problems[0].getMessage()
+
+
+# --- the viewer process and its address --------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("bind", "host"),
+    [
+        ("127.0.0.1", "127.0.0.1"),
+        ("0.0.0.0", "127.0.0.1"),
+        ("", "127.0.0.1"),
+        ("::", "::1"),
+        ("[::]", "::1"),
+        ("192.168.1.20", "192.168.1.20"),
+        ("fd00::5", "fd00::5"),
+        ("localhost", "localhost"),
+    ],
+)
+def test_reachable_host_maps_wildcards_to_loopback(bind, host):
+    from capture_service.viewer.sink import reachable_host
+
+    assert reachable_host(bind) == host
+
+
+def test_spawn_checks_and_connects_on_the_bind_address(monkeypatch):
+    """With viewer.bind 127.0.0.2 (standing in for a LAN address), a viewer listening there is
+    found and streamed to on that address, not on 127.0.0.1."""
+    import socket
+
+    import rerun as rr
+
+    from capture_service.viewer import sink
+
+    listener = socket.socket()
+    try:
+        listener.bind(("127.0.0.2", 0))
+    except OSError:
+        listener.close()
+        pytest.skip("127.0.0.2 is not a loopback address here")
+    listener.listen()
+    port = listener.getsockname()[1]
+    urls: list[str] = []
+    monkeypatch.setattr(rr, "GrpcSink", lambda url: urls.append(url) or url)
+    monkeypatch.setattr(sink, "spawn_viewer", lambda *a: pytest.fail("should reuse the viewer"))
+
+    class Recording:
+        def set_sinks(self, *sinks: Any, default_blueprint: Any = None) -> None:
+            pass
+
+    try:
+        opened = sink.open_sink(
+            Recording(), SinkSpec("spawn", str(port)), ViewerConfig(bind="127.0.0.2")
+        )
+    finally:
+        listener.close()
+    assert urls == [f"rerun+http://127.0.0.2:{port}/proxy"]
+    assert opened.viewer is None
+
+
+def _fake_viewer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, script: str) -> Path:
+    """Make spawn_viewer run `script` (sh) as the viewer, with its temp files in tmp_path."""
+    import tempfile
+
+    from capture_service.viewer import sink
+
+    exe = tmp_path / "fake-rerun"
+    exe.write_text("#!/bin/sh\n" + script)
+    exe.chmod(0o755)
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setattr(sink, "viewer_executable", lambda: str(exe))
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    monkeypatch.setattr(sink, "STOP_TIMEOUT_S", 0.3)
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setenv("PIDFILE", str(tmp_path / "pid"))
+    return temp
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="a POSIX shell script stands in for rerun")
+def test_a_viewer_that_fails_is_reported_and_its_log_removed(tmp_path, monkeypatch):
+    from capture_service.viewer.sink import spawn_viewer
+
+    temp = _fake_viewer(tmp_path, monkeypatch, "echo 'Error: no usable GPU adapter'\nexit 1\n")
+    with pytest.raises(UserError, match="did not start \\(Error: no usable GPU adapter\\)"):
+        spawn_viewer(free_port(), ViewerConfig(), timeout_s=5.0)
+    assert list(temp.iterdir()) == []
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="a POSIX shell script stands in for rerun")
+def test_a_viewer_that_never_answers_is_killed_and_reaped(tmp_path, monkeypatch):
+    import os
+
+    from capture_service.viewer.sink import spawn_viewer
+
+    # ignores SIGTERM, never listens: terminate() is not enough, kill() is
+    temp = _fake_viewer(
+        tmp_path, monkeypatch, "echo $$ > \"$PIDFILE\"\ntrap '' TERM\nexec sleep 30\n"
+    )
+    port = free_port()
+    with pytest.raises(UserError, match=f"no answer on port {port}"):
+        spawn_viewer(port, ViewerConfig(), timeout_s=1.0)
+    pid = int((tmp_path / "pid").read_text())
+    with pytest.raises(ProcessLookupError):  # gone and reaped, not a zombie
+        os.kill(pid, 0)
+    assert list(temp.iterdir()) == []
 
 
 # --- daemon runs, read back ----------------------------------------------------------------

@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 
 APPLICATION_ID = "capture-service"
 LOGGER_NICE = 10  # as the denoise workers: capture and publishing come first
+GRPC_FLUSH_TIMEOUT_S = 2.0  # close(): how long a viewer (connect, spawn, serve) may take
 
 
 @dataclass
@@ -227,16 +228,30 @@ class RigLogger:
         }
 
     def close(self, timeout_s: float = 10.0) -> None:
-        """Log what is queued, flush the sink and close it. The viewer (if spawned) stays open."""
+        """Log what is queued, flush the sink and close it. The viewer (if spawned) stays open.
+
+        A viewer that cannot be reached costs a warning, not an exception: the flush gives up
+        after GRPC_FLUSH_TIMEOUT_S and the sink is closed regardless (the SDK itself then waits
+        up to 5 s for a last connection attempt before it drops what it holds)."""
         with self._cond:
             self._closing = True
             self._cond.notify_all()
         self._thread.join(timeout_s)
+        # a file may take its time; a viewer that answers takes well under a second
+        flush_s = timeout_s if self.spec.mode == "save" else min(timeout_s, GRPC_FLUSH_TIMEOUT_S)
         try:
-            self.recording.flush(timeout_sec=timeout_s)
-            self.recording.disconnect()
-        except Exception:
-            log.exception("closing the Rerun recording failed")
+            self.recording.flush(timeout_sec=flush_s)
+        except Exception as exc:  # the bindings raise RuntimeError (unreachable, timed out)
+            log.warning(
+                "Rerun viewer: the last flush failed while %s (%s); what was not sent is dropped",
+                self.sink.description,
+                exc,
+            )
+        finally:
+            try:
+                self.recording.disconnect()
+            except Exception as exc:
+                log.warning("Rerun viewer: closing the recording failed (%s)", exc)
         c = self.counters
         log.info(
             "Rerun viewer: %d sets logged (%d denoised frames), %d dropped, %d errors",

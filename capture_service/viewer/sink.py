@@ -10,6 +10,7 @@ address, and `spawn` starts the viewer binary itself with `--bind`. Both use `vi
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import ipaddress
 import logging
@@ -35,6 +36,7 @@ MODES: tuple[Mode, ...] = ("none", "spawn", "connect", "serve", "save")
 DEFAULT_PORT = 9876
 SPEC_HELP = "none, spawn[=PORT], connect[=URL], serve[=PORT] or save=PATH"
 _URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+STOP_TIMEOUT_S = 2.0  # a viewer that did not start: from terminate() to kill()
 
 
 def disable_analytics() -> None:
@@ -145,7 +147,10 @@ def open_sink(
         assert spec.target is not None
         path = Path(spec.target)
         check_writable(path)
-        recording.set_sinks(rr.FileSink(str(path)), default_blueprint=blueprint)
+        # no footer: the SDK would keep an index entry per chunk in memory for the whole run
+        # (it grows without bound); `rerun rrd optimize` can add one to the file afterwards
+        file_sink = rr.FileSink(str(path), write_footer=False)
+        recording.set_sinks(file_sink, default_blueprint=blueprint)
         return OpenedSink(f"saving to {path}")
     if spec.mode == "connect":
         url = connect_url(spec)
@@ -171,11 +176,11 @@ def open_sink(
     if spec.mode == "spawn":
         p = port(spec)
         viewer = None
-        if _listening("127.0.0.1", p):
+        if _listening(config.bind, p):
             log.info("a Rerun viewer already listens on port %d: using it", p)
         else:
             viewer = spawn_viewer(p, config)
-        url = f"rerun+http://127.0.0.1:{p}/proxy"
+        url = f"rerun+http://{_url_host(reachable_host(config.bind))}:{p}/proxy"
         recording.set_sinks(rr.GrpcSink(url), default_blueprint=blueprint)
         return OpenedSink(f"streaming to a local viewer at {url}", viewer)
     raise UserError(f"--rerun {spec}: nothing to open")
@@ -200,10 +205,23 @@ def _warn_if_exposed(bind: str) -> None:
         )
 
 
+def reachable_host(bind: str) -> str:
+    """The address to reach a server bound to `bind` from this host: the wildcard addresses
+    (0.0.0.0, ::) map to loopback, any other address is used as it is."""
+    if bind in ("", "0.0.0.0"):
+        return "127.0.0.1"
+    if bind in ("::", "[::]"):
+        return "::1"
+    return bind.strip("[]")
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
+
+
 def _listening(host: str, port_number: int) -> bool:
-    target = "127.0.0.1" if host in ("0.0.0.0", "") else "::1" if host == "::" else host
     try:
-        with socket.create_connection((target, port_number), timeout=0.2):
+        with socket.create_connection((reachable_host(host), port_number), timeout=0.2):
             return True
     except OSError:
         return False
@@ -248,36 +266,56 @@ def spawn_viewer(
         config.server_memory_limit,
         "--expect-data-soon",
     ]
-    log_file = tempfile.NamedTemporaryFile(  # noqa: SIM115 - the viewer writes it after we return
+    # kept while the viewer runs (it writes there after we return); removed if it fails to start
+    log_file = tempfile.NamedTemporaryFile(  # noqa: SIM115 - closed below, the viewer keeps it
         prefix="rerun-viewer-", suffix=".log", delete=False
     )
-    proc = subprocess.Popen(
-        args,
-        stdout=log_file,
-        stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-        start_new_session=True,
-        env=dict(os.environ),
-    )
+    log_path = Path(log_file.name)
+    try:
+        proc = subprocess.Popen(
+            args,
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env=dict(os.environ),
+        )
+    except OSError as exc:
+        log_file.close()
+        log_path.unlink(missing_ok=True)
+        raise UserError(f"--rerun spawn: cannot run {args[0]} ({exc.strerror})") from None
     log_file.close()
     deadline = time.monotonic() + timeout_s
     ready_since: float | None = None
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             break
-        if _listening("127.0.0.1", port_number):
+        if _listening(config.bind, port_number):
             ready_since = ready_since or time.monotonic()
             if time.monotonic() - ready_since > 0.5:  # it also has to survive opening its window
-                log.info("started the Rerun viewer (pid %d, log %s)", proc.pid, log_file.name)
+                log.info("started the Rerun viewer (pid %d, log %s)", proc.pid, log_path)
                 return proc
         time.sleep(0.05)
-    if proc.poll() is None:
-        proc.terminate()
-    reason = _last_error_line(Path(log_file.name)) or f"no answer on port {port_number}"
+    _stop(proc)
+    reason = _last_error_line(log_path) or f"no answer on port {port_number}"
+    log_path.unlink(missing_ok=True)
     raise UserError(
         f"--rerun spawn: the Rerun viewer did not start ({reason}); "
         "use --rerun save=PATH or --rerun serve instead"
     )
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    """Terminate a viewer that did not start, kill it if it does not go, and reap it."""
+    if proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(STOP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(STOP_TIMEOUT_S)
 
 
 def _last_error_line(path: Path) -> str | None:
