@@ -5,7 +5,8 @@ times back to back in one run: viewer off, `--rerun save` at every_nth 3 (the de
 `--rerun save` at every_nth 1 (every set: the worst case). For each: frames published per
 camera per second, sets published / partial / dropped, process CPU in cores, and the logging
 thread's time per set (median, p90) with its logged / dropped counts, and the publish
-latency (frame arrival to publication, last 300 frames per camera).
+latency (frame arrival to publication, last 300 frames per camera). Counts cover the measured
+seconds only, after one second of warm-up.
 
     python benchmarks/viewer.py --seconds 10 --out benchmarks/results/viewer.json
 """
@@ -56,23 +57,36 @@ def one_run(seconds: float, every_nth: int | None, folder: Path) -> dict[str, An
     service = CaptureService(config, listen=[f"tcp/127.0.0.1:{free_port()}"], rerun=spec)
     service.start()
     logger = service.viewer
-    time.sleep(1.0)  # warm-up: clocks settle, render workers fill
-    published0 = {c: m.published for c, m in service._metrics.items()}
-    sets0 = service._sets_published
-    cpu0, t0 = time.process_time(), time.monotonic()
-    time.sleep(seconds)
-    cpu1, t1 = time.process_time(), time.monotonic()
-    published1 = {c: m.published for c, m in service._metrics.items()}
-    sets1 = service._sets_published
-    latency = [v for m in service._metrics.values() for v in m.latency_ms]
-    service.close()
+    try:
+        time.sleep(1.0)  # warm-up: clocks settle, render workers fill
+
+        def counts() -> dict[str, Any]:
+            return {
+                "published": {c: m.published for c, m in service._metrics.items()},
+                "sets": service._sets_published,
+                "partial": service.assembler.stats.partial,
+                "dropped": service._sets_dropped,
+                "logged": logger.counters.logged if logger is not None else 0,
+                "logger_dropped": logger.counters.dropped if logger is not None else 0,
+            }
+
+        before = counts()
+        cpu0, t0 = time.process_time(), time.monotonic()
+        time.sleep(seconds)
+        cpu1, t1 = time.process_time(), time.monotonic()
+        after = counts()
+        latency = [v for m in service._metrics.values() for v in m.latency_ms]
+    finally:
+        service.close()
     wall = t1 - t0
+    published0, published1 = before["published"], after["published"]
     result: dict[str, Any] = {
         "viewer": "off" if every_nth is None else f"save, every_nth {every_nth}",
         "fps_per_camera": {c: round((published1[c] - published0[c]) / wall, 2) for c in published0},
-        "sets_per_s": round((sets1 - sets0) / wall, 2),
-        "sets_partial": service.assembler.stats.partial,
-        "sets_dropped": service._sets_dropped,
+        "sets_per_s": round((after["sets"] - before["sets"]) / wall, 2),
+        # counted over the measured seconds only, not the warm-up
+        "sets_partial": after["partial"] - before["partial"],
+        "sets_dropped": after["dropped"] - before["dropped"],
         "cores": round((cpu1 - cpu0) / wall, 3),
         "publish_latency_ms_p50": pct(latency, 0.5),
         "publish_latency_ms_p99": pct(latency, 0.99),
@@ -82,9 +96,10 @@ def one_run(seconds: float, every_nth: int | None, folder: Path) -> dict[str, An
         result.update(
             log_ms_per_set_p50=pct(ms, 0.5),
             log_ms_per_set_p90=pct(ms, 0.9),
-            sets_logged=logger.counters.logged,
-            sets_dropped_by_logger=logger.counters.dropped,
+            sets_logged=after["logged"] - before["logged"],
+            sets_dropped_by_logger=after["logger_dropped"] - before["logger_dropped"],
             logging_errors=logger.counters.errors,
+            # the whole file over every set logged into it (warm-up and shutdown included)
             rrd_mb_per_logged_set=round(
                 rrd.stat().st_size / 1e6 / max(1, logger.counters.logged), 2
             ),
