@@ -421,7 +421,7 @@ def test_devices_are_listed_with_their_modes(fakes):
     assert lines[4].endswith("640x360 @ 6/15, 848x480 @ 15")
 
 
-def test_a_rig_of_the_attached_cameras_is_the_default():
+def test_run_attached_makes_a_rig_of_the_attached_cameras():
     from capture_service.sources.realsense import rig_config_for
 
     assert rig_config_for([]) is None
