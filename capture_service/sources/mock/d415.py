@@ -147,6 +147,8 @@ def _sensor(
     valid = np.empty(w, np.bool_)
     col_min = np.empty(w + 2, np.float32)
     col_max = np.empty(w + 2, np.float32)
+    d_row = np.empty(w, np.float32)
+    keep = np.empty(w, np.uint8)
     for y in range(h):
         up, down = max(0, y - 1), min(h - 1, y + 1)
         for x in range(w):
@@ -172,20 +174,21 @@ def _sensor(
             u = f32(x) - disp[x]
             valid[x] = valid[x] & (run_min >= u - f32(0.5))
             run_min = min(run_min, u)
+        # two simple loops rather than one: LLVM vectorises these, not the fused loop
         for x in range(w):
-            z = z_row[x]
             near = min(col_min[x], min(col_min[x + 1], col_min[x + 2]))
             far = max(col_max[x], max(col_max[x + 1], col_max[x + 2]))
             # depth edges (the 3x3 neighbourhood spans more than 4 % of the depth) either vanish
             # or fly: land between the nearest and farthest surface around them
-            edge = far - near > f32(0.04) * z
+            span = far - near
+            edge = span > f32(0.04) * z_row[x]
             roll = f32(uniform[y, x])
             flying = edge & (roll >= invalid_byte)
-            share = (roll - invalid_byte) * inv_fly_range
-            d_fly = fb32 / (near + (far - near) * share)
+            d_fly = fb32 / (near + span * ((roll - invalid_byte) * inv_fly_range))
             d = d_fly if flying else disp[x]
-            d += sub_corr * corr[y, x] + sub_fine * f32(fine[0, y, x])
-            d = np.floor(d * steps + f32(0.5)) * inv_steps  # sub-pixel quantisation
-            ok = valid[x] & (flying | ~edge) & (d > f32(0.0))
+            d_row[x] = d + sub_corr * corr[y, x] + sub_fine * f32(fine[0, y, x])
+            keep[x] = np.uint8(valid[x]) & np.uint8(flying | (not edge))
+        for x in range(w):
+            d = np.floor(d_row[x] * steps + f32(0.5)) * inv_steps  # sub-pixel quantisation
             mm = min(f32(65535.0), mm_fb / max(d, f32(1e-3)) + f32(0.5))
-            out[y, x] = np.uint16(mm) if ok else np.uint16(0)
+            out[y, x] = np.uint16(mm) * np.uint16(keep[x] & np.uint8(d > f32(0.0)))
