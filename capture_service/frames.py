@@ -129,3 +129,9 @@ class FrameSet:
         """Spread of the member frames' aligned capture times."""
         times = [f.t_global_ns for f in self.frames.values()]
         return max(times) - min(times) if times else 0
+
+
+def check_z16(depth: npt.NDArray[Any]) -> None:
+    """Raise ValueError unless `depth` is a (H, W) uint16 depth image (what denoisers take)."""
+    if depth.dtype != np.uint16 or depth.ndim != 2:
+        raise ValueError(f"depth must be a (H, W) uint16 image, got {depth.dtype} {depth.shape}")

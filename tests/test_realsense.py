@@ -58,6 +58,13 @@ def fakes():
         fake.close()
 
 
+def stop_all(readers: list[CameraReader]) -> None:
+    for r in readers:  # all at once, as the service does
+        r.request_stop()
+    for r in readers:
+        r.stop()
+
+
 class Collect:
     def __init__(self) -> None:
         self.sets: list[FrameSet] = []
@@ -96,10 +103,7 @@ def test_injected_frames_arrive_intact_in_framesets(fakes):
         assert wait_until(lambda: len(collect.complete()) >= 60, 15), collect.sets[-3:]
     finally:
         rig.close()
-        for r in readers:
-            r.request_stop()
-        for r in readers:
-            r.stop()
+        stop_all(readers)
     # the sync option was set before streaming began: master 1, slaves 2; high accuracy preset
     assert [f.sync_mode_at_first_frame for f in fakes] == [1, 2, 2, 2]
     assert all(f.preset_at_first_frame == 3 for f in fakes)
@@ -245,10 +249,7 @@ def test_a_stalled_camera_disconnects_and_reconnects_while_the_others_stream(fak
         assert readers[1].reconnects == 1
     finally:
         rig.close()
-        for r in readers:
-            r.request_stop()
-        for r in readers:
-            r.stop()
+        stop_all(readers)
     assert ("cam2", "disconnected") in states and ("cam1", "disconnected") in states
     assert all(r.state == "stopped" and not r.alive for r in readers)
     leaked = {t.name for t in threading.enumerate() if t.is_alive()} - before

@@ -4,7 +4,6 @@ Rerun's own reader (entities, frame counts, depth equal to what Zenoh subscriber
 from __future__ import annotations
 
 import logging
-import subprocess
 import sys
 import threading
 import time
@@ -16,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import endpoint, free_port
+from test_cli import run_cli
 
 from capture_service.client import CaptureClient
 from capture_service.config import ViewerConfig, default_mock_config, parse_config
@@ -23,15 +23,6 @@ from capture_service.errors import UserError
 from capture_service.frames import FrameSet
 from capture_service.service import CaptureService
 from capture_service.viewer.sink import SinkSpec, connect_url, parse_spec
-
-
-def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "capture_service", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
 
 
 def read_rrd(path: Path) -> dict[str, dict[str, Any]]:

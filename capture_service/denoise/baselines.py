@@ -7,6 +7,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from capture_service.frames import check_z16
+
 
 class BilateralDenoiser:
     """OpenCV's bilateral filter on depth in metres, with holes kept out of it.
@@ -26,10 +28,7 @@ class BilateralDenoiser:
     def denoise(
         self, depth: npt.NDArray[np.uint16], depth_scale: float, camera: str = ""
     ) -> npt.NDArray[np.uint16]:
-        if depth.dtype != np.uint16 or depth.ndim != 2:
-            raise ValueError(
-                f"depth must be a (H, W) uint16 image, got {depth.dtype} {depth.shape}"
-            )
+        check_z16(depth)
         metres = depth.astype(np.float32) * np.float32(depth_scale)
         valid = (depth > 0).astype(np.float32)
         k = (self.diameter, self.diameter)

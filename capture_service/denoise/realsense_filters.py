@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from capture_service.frames import check_z16
 from capture_service.sources.realsense.sdk import load_sdk
 
 
@@ -98,10 +99,7 @@ class RealSenseFilterDenoiser:
     def denoise(
         self, depth: npt.NDArray[np.uint16], depth_scale: float, camera: str = ""
     ) -> npt.NDArray[np.uint16]:
-        if depth.dtype != np.uint16 or depth.ndim != 2:
-            raise ValueError(
-                f"depth must be a (H, W) uint16 image, got {depth.dtype} {depth.shape}"
-            )
+        check_z16(depth)
         rs = self._rs
         pixels = np.ascontiguousarray(depth)
         chain = self._chain(camera, (pixels.shape[0], pixels.shape[1]), depth_scale)

@@ -20,6 +20,7 @@ import numpy.typing as npt
 import onnxruntime as ort
 
 from capture_service.errors import UserError
+from capture_service.frames import check_z16
 
 log = logging.getLogger(__name__)
 
@@ -155,10 +156,7 @@ class Denoiser:
     ) -> npt.NDArray[np.uint16]:
         """A z16 depth map `(H, W)` in units of `depth_scale` metres -> denoised z16 `(H, W)`,
         zero exactly where the input is zero. The network keeps no state: `camera` is unused."""
-        if depth.dtype != np.uint16 or depth.ndim != 2:
-            raise ValueError(
-                f"depth must be a (H, W) uint16 image, got {depth.dtype} {depth.shape}"
-            )
+        check_z16(depth)
         metres = depth.astype(np.float32) * np.float32(depth_scale)
         out = self.denoise_metres(metres)
         units = np.rint(out / np.float32(depth_scale))
