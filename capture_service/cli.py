@@ -142,7 +142,13 @@ def build_parser() -> argparse.ArgumentParser:
     denoise = sub.add_parser(
         "denoise", help="a stand-alone denoise worker: subscribes raw, publishes denoised"
     )
-    denoise.add_argument("--model", type=Path, required=True, metavar="FILE.onnx")
+    denoise.add_argument(
+        "--model",
+        type=Path,
+        default=DEFAULT_MODEL,
+        metavar="FILE.onnx",
+        help="the model (default: the one shipped in models/)",
+    )
     denoise.add_argument("--providers", default="cpu", help="e.g. tensorrt,cuda,cpu (cpu)")
     denoise.add_argument("--threads", type=int, metavar="N", help="onnxruntime threads")
     denoise.add_argument("--rig", default="*", help="rig name (all rigs)")
@@ -182,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     status = sub.add_parser("status", help="ask a running service for its health")
     status.add_argument("--rig", default="*", help="rig name (all rigs)")
+    status.add_argument("--prefix", default="capture", help="first chunk of the service's keys")
     status.add_argument("--timeout", type=float, default=2.0, metavar="S")
     _add_zenoh_flags(status, "none")
     status.set_defaults(handler=cmd_status)
@@ -486,7 +493,10 @@ def cmd_status(args: argparse.Namespace) -> int:
     from capture_service.client import CaptureClient
 
     with CaptureClient(
-        connect=args.connect, listen=args.listen, zenoh_config=args.zenoh_config
+        connect=args.connect,
+        listen=args.listen,
+        zenoh_config=args.zenoh_config,
+        prefix=args.prefix,
     ) as client:
         answers = client.status(rig=args.rig, timeout=args.timeout)
     if not answers:

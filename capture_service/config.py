@@ -145,6 +145,11 @@ class CameraConfig(_Model):
                 f"camera {self.name}: {self.width}x{self.height}@{self.fps} is not a supported "
                 f"D415 depth mode; use one of {allowed}"
             )
+        if self.backend == "replay":
+            raise ValueError(
+                f"camera {self.name}: backend replay (recorded sets) is not available yet; use "
+                "mock, realsense or realsense-playback"
+            )
         if self.backend == "realsense-playback" and self.realsense.file is None:
             raise ValueError(
                 f"camera {self.name}: backend realsense-playback needs realsense.file "
@@ -338,6 +343,10 @@ def _resolve_paths(config: ServiceConfig, base_dir: Path) -> None:
 
     config.zenoh.config_file = fix(config.zenoh.config_file)
     config.calibration = fix(config.calibration)
+    if "directory" in config.recorder.model_fields_set:  # written in the file, not the default
+        config.recorder.directory = fix(config.recorder.directory) or config.recorder.directory
+    if config.viewer.mode == "save" and config.viewer.target:
+        config.viewer.target = str(fix(Path(config.viewer.target)))
     for cam in config.cameras:
         cam.realsense.advanced_json = fix(cam.realsense.advanced_json)
         cam.realsense.file = fix(cam.realsense.file)

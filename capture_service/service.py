@@ -21,7 +21,7 @@ from capture_service.sources.base import CameraState
 from capture_service.sync import SyncAssembler, SyncMonitor
 from capture_service.transport.keys import Keys
 from capture_service.transport.publisher import RigPublisher
-from capture_service.transport.session import build_config, open_session
+from capture_service.transport.session import build_config, exposure_warnings, open_session
 from capture_service.viewer.sink import SinkSpec, spec_from_config
 
 log = logging.getLogger(__name__)
@@ -125,6 +125,8 @@ class CaptureService:
             )
         if self.rerun_spec.mode != "none":
             self._start_viewer(sources, denoised=denoiser is not None)
+        for warning in exposure_warnings(self._zenoh_conf):
+            log.warning("zenoh: %s", warning)
         try:
             self.session = open_session(self._zenoh_conf)
         except BaseException:

@@ -94,3 +94,23 @@ def test_missing_calibration_camera_names_the_fix():
         ConfigError, match=r"no calibration for camera 'cam9'.*cam0, cam1, cam2, cam3"
     ):
         calib.camera("cam9")
+
+
+def test_save_path_and_recordings_folder_resolve_against_the_config_folder(tmp_path):
+    path = tmp_path / "rig.yaml"
+    path.write_text(
+        "cameras: [{name: cam0, serial: '1'}]\n"
+        "viewer: {mode: save, target: runs/a.rrd}\nrecorder: {directory: recs}\n"
+    )
+    config = load_config(path)
+    assert config.viewer.target == str(tmp_path / "runs" / "a.rrd")
+    assert config.recorder.directory == tmp_path / "recs"
+    path.write_text(
+        "cameras: [{name: cam0, serial: '1'}]\nviewer: {mode: connect, target: '9877'}\n"
+    )
+    assert load_config(path).viewer.target == "9877"  # a port, not a path
+
+
+def test_a_backend_that_is_not_there_yet_fails_at_load(tmp_path):
+    with pytest.raises(ConfigError, match=r":2: .*backend replay .* is not available yet"):
+        parse_config("cameras:\n  - {name: c, serial: '1', backend: replay}\n", source="r.yaml")

@@ -171,3 +171,17 @@ def test_default_session_config_is_loopback_without_scouting():
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("mode")) == "peer"
     assert isinstance(conf, zenoh.Config)
+
+
+def test_exposure_beyond_this_host_is_named(tmp_path):
+    from capture_service.config import ZenohConfig
+    from capture_service.transport.session import build_config, exposure_warnings
+
+    assert exposure_warnings(build_config(ZenohConfig())) == []  # the secure default
+    wide = exposure_warnings(build_config(ZenohConfig(), listen=["tcp/0.0.0.0:7447"]))
+    assert wide == ["listening on tcp/0.0.0.0:7447: reachable from other hosts"]
+    raw = tmp_path / "zenoh.json5"
+    raw.write_text('{ mode: "peer" }')  # Zenoh's own defaults: every interface, multicast on
+    warnings = exposure_warnings(build_config(ZenohConfig(), config_file=raw))
+    assert any("reachable from other hosts" in w for w in warnings)
+    assert any("multicast scouting is on" in w for w in warnings)

@@ -62,6 +62,31 @@ def build_config(
     return conf
 
 
+_LOOPBACK_HOSTS = ("127.", "[::1]", "localhost")
+
+
+def exposure_warnings(conf: zenoh.Config) -> list[str]:
+    """What in an effective Zenoh config reaches beyond this host: listeners on other
+    interfaces, and multicast scouting. A hand-written Zenoh config file can bring either."""
+    warnings = []
+    listen = json.loads(conf.get_json("listen/endpoints") or "null")
+    if isinstance(listen, dict):  # per-mode endpoints
+        listen = [ep for eps in listen.values() for ep in (eps or [])]
+    if not listen:
+        warnings.append(
+            "no listen endpoints are set, so Zenoh listens on every interface; "
+            "set listen/endpoints (e.g. tcp/127.0.0.1:7447) to keep it on this host"
+        )
+    for ep in listen or []:
+        host = str(ep).split("/", 1)[-1].rsplit(":", 1)[0]
+        if not host.startswith(_LOOPBACK_HOSTS):
+            warnings.append(f"listening on {ep}: reachable from other hosts")
+    multicast = json.loads(conf.get_json("scouting/multicast/enabled") or "null")
+    if multicast is not False:
+        warnings.append("multicast scouting is on: the service announces itself on the network")
+    return warnings
+
+
 def client_settings(
     connect: Sequence[str] | None = None,
     listen: Sequence[str] | None = None,
