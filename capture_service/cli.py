@@ -166,7 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--crop", type=int, default=128, help="square crop size in pixels")
     train.add_argument("--lr", type=float, default=1e-3)
     train.add_argument("--ndf", type=int, default=8, help="network width (8 in the paper)")
-    train.add_argument("--init", type=Path, metavar="CHECKPOINT.pt", help="continue from here")
+    train.add_argument(
+        "--init",
+        type=Path,
+        metavar="CHECKPOINT.pt|MODEL.onnx",
+        help="continue from a checkpoint, or from an exported model with its card",
+    )
     train.set_defaults(handler=cmd_train)
 
     evaluate = sub.add_parser(

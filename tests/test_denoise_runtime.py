@@ -122,3 +122,19 @@ def test_train_export_evaluate_round_trip(tmp_path, capsys):
     assert set(metrics) >= {"raw", "bilateral", "model", "pixels", "held_out"}
     assert metrics["pixels"] > 100_000 and metrics["raw"]["mae_mm"] > 0
     assert json.loads(onnx_path.with_suffix(".json").read_text())["metrics"] == metrics
+    assert "realsense" in metrics  # librealsense's filters, where pyrealsense2 loads
+
+    # an exported model trains on without its checkpoint: the weights come back exactly
+    from capture_service.training.export import load_checkpoint
+
+    from_onnx, info = load_checkpoint(onnx_path)
+    from_ckpt, _ = load_checkpoint(ckpt)
+    for (k, a), b in zip(
+        from_ckpt.state_dict().items(), from_onnx.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b), k
+    assert info["training"]["steps"] == 3
+    more = tmp_path / "more.pt"
+    args = ["train", "-o", str(more), "--init", str(onnx_path), "--steps", "2", "--batch", "2"]
+    assert main([*args, "--crop", "64"]) == 0
+    assert torch.load(more, weights_only=True)["training"]["total_steps"] == 5

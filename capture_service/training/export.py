@@ -35,6 +35,10 @@ def save_checkpoint(model: DenoiserNet, path: Path, training: dict[str, Any] | N
 
 
 def load_checkpoint(path: Path) -> tuple[DenoiserNet, dict[str, Any]]:
+    """A model and its checkpoint dict, from a checkpoint or from an exported model (.onnx with
+    its model card), so a shipped model can be trained further without its checkpoint."""
+    if Path(path).suffix == ".onnx":
+        return _from_onnx(Path(path))
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
@@ -96,3 +100,33 @@ def export_onnx(
     }
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     return card
+
+
+def _from_onnx(path: Path) -> tuple[DenoiserNet, dict[str, Any]]:
+    import numpy as np
+    import onnx
+    from onnx import numpy_helper
+
+    card_path = path.with_suffix(".json")
+    try:
+        card = json.loads(card_path.read_text())
+        graph = onnx.load(str(path)).graph
+    except (OSError, ValueError) as exc:
+        raise UserError(
+            f"{path}: cannot read the model and its card {card_path.name} ({exc})"
+        ) from None
+    model = DenoiserNet(int(card["ndf"]))
+    weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    state = model.state_dict()
+    missing = sorted(set(state) - set(weights))
+    if missing:
+        raise UserError(f"{path}: not this network's export (no {missing[0]} among its weights)")
+    model.load_state_dict({k: torch.from_numpy(np.array(weights[k])) for k in state})
+    ckpt = {
+        "format": "capture-service/denoiser-checkpoint/1",
+        "ndf": card["ndf"],
+        "depth_clip_m": card["depth_clip_m"],
+        "training": card["training"],
+        "state_dict": model.state_dict(),
+    }
+    return model.eval(), ckpt
