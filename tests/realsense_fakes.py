@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from capture_service.sources.realsense.devices import ChangeCounter
 from capture_service.sources.realsense.sdk import load_sdk
 
 MODES = ((640, 360, 30), (1280, 720, 30), (848, 480, 30), (848, 480, 60), (848, 480, 90))
@@ -208,14 +209,13 @@ class FakeRig:
         self._thread.join(5)
 
 
-class FakeDirectory:
+class FakeDirectory(ChangeCounter):
     """The attached fakes, searched by serial; `unplug` and `plug` fire a device change."""
 
     def __init__(self, fakes: list[FakeD415]) -> None:
+        super().__init__()
         self.fakes = {f.serial: f for f in fakes}
         self.attached = set(self.fakes)
-        self._changed = threading.Condition()
-        self._generation = 0
 
     def find(self, serial: str) -> Any | None:
         return self.fakes[serial].device if serial in self.attached else None
@@ -223,25 +223,12 @@ class FakeDirectory:
     def serials(self) -> list[str]:
         return sorted(self.attached)
 
-    def generation(self) -> int:
-        with self._changed:
-            return self._generation
-
-    def wait_for_change(self, generation: int, timeout_s: float) -> bool:
-        with self._changed:
-            return self._changed.wait_for(lambda: self._generation > generation, timeout_s)
-
-    def _bump(self) -> None:
-        with self._changed:
-            self._generation += 1
-            self._changed.notify_all()
-
     def unplug(self, serial: str) -> None:
         self.attached.discard(serial)
         self.fakes[serial].pause()
-        self._bump()
+        self.changed()
 
     def plug(self, serial: str) -> None:
         self.attached.add(serial)
         self.fakes[serial].start(own_thread=False)
-        self._bump()
+        self.changed()

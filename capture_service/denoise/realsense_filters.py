@@ -27,7 +27,7 @@ class _Chain:
     queue: Any
     spatial: Any
     temporal: Any
-    device: Any
+    device: Any  # kept alive: the sensor belongs to it
     number: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
 

@@ -101,7 +101,6 @@ class RealSenseCamera(CameraSource):
         self._advanced_json = self._read_advanced_json()
         self._lock = threading.Lock()
         self._interrupted = threading.Event()
-        self._device: Any = None
         self._sensor: Any = None
         self._queue: Any = None
         self._generation = 0
@@ -155,19 +154,18 @@ class RealSenseCamera(CameraSource):
             )
         desc = describe(device)
         if desc.usb2:
-            modes = ", ".join(f"{w}x{h}@{f}" for w, h, f in desc.depth_ir_modes()) or "none"
             log.warning(
                 "%s (%s) is on a USB %s link: only these depth+IR modes work there: %s. "
                 "Plug it into a USB 3 port with a USB 3 cable for the full rate.",
                 self.name,
                 desc.serial,
                 desc.usb_type,
-                modes,
+                desc.mode_text(),
             )
         sensor = stereo_sensor(device)
         self._check_device(device, sensor, desc)
         depth, _ = self.stream_profiles(sensor, desc)
-        return self._info(device, sensor, depth, desc)
+        return self._info(sensor, depth, desc)
 
     def _check_device(self, device: Any, sensor: Any, desc: DeviceDescription) -> None:
         rs = self._rs
@@ -202,17 +200,14 @@ class RealSenseCamera(CameraSource):
         depth = _profile_for(sensor, rs.stream.depth, rs.format.z16, c.width, c.height, c.fps)
         ir = _profile_for(sensor, rs.stream.infrared, rs.format.y8, c.width, c.height, c.fps)
         if depth is None or ir is None:
-            modes = ", ".join(f"{w}x{h}@{f}" for w, h, f in desc.depth_ir_modes()) or "none"
             raise DeviceError(
                 f"camera {self.name} ({desc.serial}): {c.width}x{c.height}@{c.fps} depth Z16 + "
                 f"infrared Y8 is not offered by the device (USB {desc.usb_type}); it offers: "
-                f"{modes}"
+                f"{desc.mode_text()}"
             )
         return depth, ir
 
-    def _info(
-        self, device: Any, sensor: Any, depth_profile: Any, desc: DeviceDescription
-    ) -> CameraInfo:
+    def _info(self, sensor: Any, depth_profile: Any, desc: DeviceDescription) -> CameraInfo:
         return CameraInfo(
             name=self.name,
             serial=desc.serial,
@@ -340,10 +335,10 @@ class RealSenseCamera(CameraSource):
         depth, ir = self.stream_profiles(sensor, desc)
         self.configure(device, sensor)
         self._depth_scale = self._scale_of(sensor)
-        self.info = self._info(device, sensor, depth, desc)
+        self.info = self._info(sensor, depth, desc)
         queue = self._rs.frame_queue(16, keep_frames=False)
         with self._lock:
-            self._device, self._sensor, self._queue = device, sensor, queue
+            self._sensor, self._queue = sensor, queue
             self._pending.clear()
             self._last_number = None
             self._clock.reset()
@@ -468,7 +463,7 @@ class RealSenseCamera(CameraSource):
 
     def disconnect(self) -> None:
         with self._lock:
-            sensor, self._sensor, self._queue, self._device = self._sensor, None, None, None
+            sensor, self._sensor, self._queue = self._sensor, None, None
             self._pending.clear()
         self._first = None
         if sensor is None:
@@ -530,7 +525,7 @@ class RealSensePlayback(RealSenseCamera):
                     desc.serial,
                     self.cam.serial,
                 )
-            return self._info(device, sensor, depth, desc)
+            return self._info(sensor, depth, desc)
         finally:
             self._ctx.unload_device(str(self._file))
 
@@ -567,7 +562,8 @@ class RealSensePlayback(RealSenseCamera):
 
 
 class _NoDirectory:
-    """A recording is always 'attached'."""
+    """A recording has no device to look up (it is loaded from its file): nothing is ever
+    plugged in or out."""
 
     def find(self, serial: str) -> Any | None:
         return None

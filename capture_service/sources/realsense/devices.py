@@ -36,6 +36,10 @@ class DeviceDescription:
     product_line: str
     modes: tuple[StreamMode, ...] = field(default_factory=tuple)
 
+    def mode_text(self) -> str:
+        """The depth+IR modes as `640x360@30, ...`, for messages."""
+        return ", ".join(f"{w}x{h}@{f}" for w, h, f in self.depth_ir_modes()) or "none"
+
     @property
     def usb2(self) -> bool:
         return self.usb_type.startswith(_USB2)
@@ -113,22 +117,38 @@ class DeviceDirectory(Protocol):
         """Block until the counter passes `generation` (True) or `timeout_s` passes (False)."""
 
 
-class ContextDirectory:
-    """The attached cameras as librealsense's context sees them, with its change callback."""
+class ChangeCounter:
+    """The `generation` / `wait_for_change` half of a DeviceDirectory."""
 
     def __init__(self) -> None:
-        rs = load_sdk()
-        self._rs = rs
-        self._ctx = rs.context()
         self._changed = threading.Condition()
         self._generation = 0
-        self._ctx.set_devices_changed_callback(self._on_change)
 
-    def _on_change(self, info: Any) -> None:
-        # runs on librealsense's thread: only count, the cameras look for themselves
+    def changed(self) -> None:
+        """A device arrived or went away."""
         with self._changed:
             self._generation += 1
             self._changed.notify_all()
+
+    def generation(self) -> int:
+        with self._changed:
+            return self._generation
+
+    def wait_for_change(self, generation: int, timeout_s: float) -> bool:
+        with self._changed:
+            return self._changed.wait_for(lambda: self._generation > generation, timeout_s)
+
+
+class ContextDirectory(ChangeCounter):
+    """The attached cameras as librealsense's context sees them, with its change callback."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        rs = load_sdk()
+        self._rs = rs
+        self._ctx = rs.context()
+        # runs on librealsense's thread: only count, the cameras look for themselves
+        self._ctx.set_devices_changed_callback(lambda info: self.changed())
 
     def _devices(self) -> list[tuple[str, Any]]:
         found = []
@@ -144,14 +164,6 @@ class ContextDirectory:
 
     def serials(self) -> list[str]:
         return [s for s, _ in self._devices()]
-
-    def generation(self) -> int:
-        with self._changed:
-            return self._generation
-
-    def wait_for_change(self, generation: int, timeout_s: float) -> bool:
-        with self._changed:
-            return self._changed.wait_for(lambda: self._generation > generation, timeout_s)
 
 
 def list_devices() -> list[DeviceDescription]:
