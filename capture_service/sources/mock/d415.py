@@ -111,7 +111,10 @@ def _metres(mm: np.uint16, far_cap: np.float32) -> np.float32:  # pragma: no cov
     return far_cap if z == np.float32(0.0) else z
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True)
+# error_model="numpy": Python's error model guards every division whose divisor the compiler
+# cannot prove non-zero with a ZeroDivisionError branch, and that branch alone kept the edge loop
+# from vectorising (8 times slower). No divisor here can be zero (depths are > 0).
+@numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _sensor(
     depth_mm: npt.NDArray[np.uint16],
     ir: npt.NDArray[np.uint8],
