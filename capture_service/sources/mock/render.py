@@ -12,11 +12,11 @@ from capture_service.sources.mock.scene import (
     _TEX,
     _TEX_SPAN,
     PROJECTOR_POS,
+    Primitive,
     Scene,
     Sphere,
     _dot_texture,
     dot_pattern,
-    screen_bbox,
 )
 
 F32 = npt.NDArray[np.float32]
@@ -72,18 +72,22 @@ class CameraRenderer:
         """Clean depth `(H, W)` in millimetres (0 where nothing) and IR `(H, W)` at time t."""
         depth: U16 = self.static_depth.copy()
         ir = np.array(self.static_ir, dtype=np.uint8)  # a copy
-        tex = _dot_texture()
         k = self.intrinsics
-        for prim in self.scene.primitives(t):
-            box = screen_bbox(prim, self.T, k)
-            if box is None:
-                continue
-            a, b = (prim.center, prim.center) if isinstance(prim, Sphere) else (prim.a, prim.b)
-            _cast(
-                self.R, self.origin, k.fx, k.fy, k.cx, k.cy, a, b, prim.radius, prim.albedo,
-                box, depth, ir, tex, PROJECTOR_POS, _TEX / _TEX_SPAN,
-            )  # fmt: skip
+        _draw_shapes(
+            self.R, self.origin, k.fx, k.fy, k.cx, k.cy, shape_table(self.scene.primitives(t)),
+            depth, ir, _dot_texture(), PROJECTOR_POS, _TEX / _TEX_SPAN,
+        )  # fmt: skip
         return depth, ir
+
+
+def shape_table(prims: list[Primitive]) -> npt.NDArray[np.float64]:
+    """The moving shapes as rows (ax, ay, az, bx, by, bz, radius, albedo); a sphere has a == b.
+    One array for one compiled call per frame: each call from Python costs microseconds."""
+    table = np.empty((len(prims), 8))
+    for row, prim in zip(table, prims, strict=True):
+        a, b = (prim.center, prim.center) if isinstance(prim, Sphere) else (prim.a, prim.b)
+        row[0:3], row[3:6], row[6], row[7] = a, b, prim.radius, prim.albedo
+    return table
 
 
 def to_millimetres(depth_m: F32) -> U16:
@@ -92,7 +96,82 @@ def to_millimetres(depth_m: F32) -> U16:
     return np.where(mm < 65535.0, mm, NO_SURFACE).astype(np.uint16)
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True)
+# error_model="numpy" on the kernels: Python's error model guards every division the compiler
+# cannot prove safe with a ZeroDivisionError branch, which keeps loops from vectorising.
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _draw_shapes(
+    R: npt.NDArray[np.float64],
+    origin: npt.NDArray[np.float64],
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    shapes: npt.NDArray[np.float64],
+    depth: U16,
+    ir: U8,
+    tex: F32,
+    projector: npt.NDArray[np.float64],
+    tex_scale: float,
+) -> None:  # pragma: no cover - compiled
+    """Draw the moving shapes (rows of `shape_table`) into `depth` (mm) and `ir`, where they
+    are nearer than what is there."""
+    h, w = depth.shape
+    for s in range(shapes.shape[0]):
+        a, b = shapes[s, 0:3], shapes[s, 3:6]
+        radius, albedo = shapes[s, 6], shapes[s, 7]
+        x0, y0, x1, y1 = _sphere_box(R, origin, fx, fy, cx, cy, w, h, a, radius)
+        if (a != b).any():  # a capsule: the box around both end spheres
+            bx0, by0, bx1, by1 = _sphere_box(R, origin, fx, fy, cx, cy, w, h, b, radius)
+            if x0 >= x1 or bx0 >= bx1:  # one end off screen: cast the whole image
+                if x0 >= x1 and bx0 >= bx1:
+                    continue
+                x0, y0, x1, y1 = 0, 0, w, h
+            else:
+                x0, y0, x1, y1 = min(x0, bx0), min(y0, by0), max(x1, bx1), max(y1, by1)
+        if x0 >= x1:
+            continue
+        _cast(
+            R, origin, fx, fy, cx, cy, a, b, radius, albedo, x0, y0, x1, y1, depth, ir, tex,
+            projector, tex_scale,
+        )  # fmt: skip
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _sphere_box(
+    R: npt.NDArray[np.float64],
+    origin: npt.NDArray[np.float64],
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    w: int,
+    h: int,
+    centre: npt.NDArray[np.float64],
+    radius: float,
+) -> tuple[int, int, int, int]:  # pragma: no cover - compiled
+    """Pixel box (x0, y0, x1, y1) that contains a sphere's image; empty (x0 >= x1) when it is
+    off screen, the whole image when it straddles the camera plane."""
+    d = centre - origin
+    c0 = R[0, 0] * d[0] + R[1, 0] * d[1] + R[2, 0] * d[2]  # the centre in camera coordinates
+    c1 = R[0, 1] * d[0] + R[1, 1] * d[1] + R[2, 1] * d[2]
+    c2 = R[0, 2] * d[0] + R[1, 2] * d[1] + R[2, 2] * d[2]
+    if c2 <= radius + 0.05:  # straddles or is behind the camera: cast the whole image
+        return (0, 0, w, h) if c2 > -radius else (0, 0, 0, 0)
+    spread = radius / np.sqrt(c2 * c2 - radius * radius)
+    u, v = fx * c0 / c2 + cx, fy * c1 / c2 + cy
+    # a sphere's image is an ellipse stretched off-axis: widen the box by the off-axis angle
+    stretch = 1.0 + np.sqrt(c0 * c0 + c1 * c1) / c2
+    ru, rv = fx * spread * stretch + 2, fy * spread * stretch + 2
+    x0, x1 = max(0, int(u - ru)), min(w, int(u + ru) + 1)
+    y0, y1 = max(0, int(v - rv)), min(h, int(v + rv) + 1)
+    if x0 >= x1 or y0 >= y1:
+        return 0, 0, 0, 0
+    return x0, y0, x1, y1
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _cast(
     R: npt.NDArray[np.float64],
     origin: npt.NDArray[np.float64],
@@ -104,16 +183,21 @@ def _cast(
     b: npt.NDArray[np.float64],
     radius: float,
     albedo: float,
-    box: tuple[int, int, int, int],
+    x0: int,
+    y0: int,
+    x1: int,
+    y1: int,
     depth: U16,
     ir: U8,
     tex: F32,
     projector: npt.NDArray[np.float64],
     tex_scale: float,
 ) -> None:  # pragma: no cover - compiled
-    """Cast the rays in `box` at a capsule from a to b (a sphere when a == b) and draw what is
-    nearer than the current depth into `depth` (mm) and `ir` (same shading as `_shade`)."""
-    x0, y0, x1, y1 = box
+    """Cast the rays of the box at a capsule from a to b (a sphere when a == b) and draw what is
+    nearer than the current depth into `depth` (mm) and `ir` (same shading as `_shade`).
+
+    Two passes per row: a branch-free one that vectorises finds where each ray first hits the
+    shape; a second one shades only the pixels that are hit and nearer."""
     ba = b - a
     oa = origin - a
     ob = origin - b
@@ -122,56 +206,76 @@ def _cast(
     oaoa = oa[0] * oa[0] + oa[1] * oa[1] + oa[2] * oa[2]
     obob = ob[0] * ob[0] + ob[1] * ob[1] + ob[2] * ob[2]
     r2 = radius * radius
+    inv_r = 1.0 / radius
     n_tex = tex.shape[0]
+    # scalars rather than array reads in the loops, so that nothing aliases the outputs
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    ba0, ba1, ba2 = ba[0], ba[1], ba[2]
+    oa0, oa1, oa2 = oa[0], oa[1], oa[2]
+    ob0, ob1, ob2 = ob[0], ob[1], ob[2]
+    capsule = baba > 0
+    n = x1 - x0
+    t_row = np.empty(n, np.float64)  # distance along the unit ray to the hit, inf for none
+    cos_row = np.empty(n, np.float64)  # cosine of the incidence angle there
+    norm_row = np.empty(n, np.float64)  # ray length per unit of depth: depth = distance / norm
     for y in range(y0, y1):
         yc = (y - cy) / fy
-        for x in range(x0, x1):
-            # the pixel's ray in the rig frame, unit length; depth = distance / norm
-            xc = (x - cx) / fx
+        for i in range(n):
+            xc = (x0 + i - cx) / fx
             norm = np.sqrt(xc * xc + yc * yc + 1.0)
-            dx = (R[0, 0] * xc + R[0, 1] * yc + R[0, 2]) / norm
-            dy = (R[1, 0] * xc + R[1, 1] * yc + R[1, 2]) / norm
-            dz = (R[2, 0] * xc + R[2, 1] * yc + R[2, 2]) / norm
-            bard = dx * ba[0] + dy * ba[1] + dz * ba[2]
-            rdoa = dx * oa[0] + dy * oa[1] + dz * oa[2]
-            t = np.inf
-            cos = 0.0
-            if baba > 0:
+            dx = (r00 * xc + r01 * yc + r02) / norm
+            dy = (r10 * xc + r11 * yc + r12) / norm
+            dz = (r20 * xc + r21 * yc + r22) / norm
+            rdoa = dx * oa0 + dy * oa1 + dz * oa2
+            if capsule:  # the same every pixel: the compiler moves it out of the loop
+                bard = dx * ba0 + dy * ba1 + dz * ba2
                 qa = baba - bard * bard
                 qb = baba * rdoa - baoa * bard
                 qc = baba * oaoa - baoa * baoa - r2 * baba
-                h = qb * qb - qa * qc
-                if h >= 0 and qa > 1e-12:
-                    tb = (-qb - np.sqrt(h)) / qa
-                    yb = baoa + tb * bard
-                    if 0 < yb < baba and tb > 0:
-                        t = tb
-                        # on the body, sqrt(h) = |ba|^2 * r * cos(incidence)
-                        cos = np.sqrt(h) / (baba * radius)
-                    else:
-                        # end caps: the sphere at a (beyond a) or at b (beyond b)
-                        if yb <= 0:
-                            oc_d, oc_sq = rdoa, oaoa
-                        else:
-                            oc_d = dx * ob[0] + dy * ob[1] + dz * ob[2]
-                            oc_sq = obob
-                        hc = oc_d * oc_d - (oc_sq - r2)
-                        if hc > 0 and -oc_d - np.sqrt(hc) > 0:
-                            t = -oc_d - np.sqrt(hc)
-                            cos = np.sqrt(hc) / radius
+                disc = qb * qb - qa * qc
+                root = np.sqrt(max(disc, 0.0))
+                tb = (-qb - root) / qa
+                yb = baoa + tb * bard
+                hits = (disc >= 0) & (qa > 1e-12)
+                body = hits & (yb > 0) & (yb < baba) & (tb > 0)
+                # else an end cap: the sphere at a (beyond a) or at b (beyond b)
+                beyond_a = yb <= 0
+                oc_d = rdoa if beyond_a else dx * ob0 + dy * ob1 + dz * ob2
+                oc_sq = oaoa if beyond_a else obob
+                disc_c = oc_d * oc_d - (oc_sq - r2)
+                root_c = np.sqrt(max(disc_c, 0.0))
+                t_cap = -oc_d - root_c
+                cap = hits & (not body) & (disc_c > 0) & (t_cap > 0)
+                t = tb if body else (t_cap if cap else np.inf)
+                # on the body, sqrt(disc) = |ba|^2 * r * cos(incidence)
+                cos = root / (baba * radius) if body else root_c * inv_r
             else:
-                hc = rdoa * rdoa - (oaoa - r2)
-                if hc > 0 and -rdoa - np.sqrt(hc) > 0:
-                    t = -rdoa - np.sqrt(hc)
-                    cos = np.sqrt(hc) / radius
+                disc_c = rdoa * rdoa - (oaoa - r2)
+                root_c = np.sqrt(max(disc_c, 0.0))
+                t_cap = -rdoa - root_c
+                t = t_cap if (disc_c > 0) & (t_cap > 0) else np.inf
+                cos = root_c * inv_r
+            t_row[i] = t
+            cos_row[i] = cos
+            norm_row[i] = norm
+        for i in range(n):
+            t = t_row[i]
             if t == np.inf:
                 continue
+            norm = norm_row[i]
             mm = t / norm * 1000.0 + 0.5
+            x = x0 + i
             current = depth[y, x]
             if mm >= 65535.0 or (current != NO_SURFACE and mm >= current):
                 continue
             depth[y, x] = np.uint16(mm)
             # the surface point lit by the projector: which dot (if any) lands there
+            xc = (x - cx) / fx
+            dx = (r00 * xc + r01 * yc + r02) / norm
+            dy = (r10 * xc + r11 * yc + r12) / norm
+            dz = (r20 * xc + r21 * yc + r22) / norm
             px = origin[0] + t * dx - projector[0]
             py = origin[1] + t * dy - projector[1]
             pz = origin[2] + t * dz - projector[2]
@@ -181,7 +285,7 @@ def _cast(
                 v = pz * tex_scale / py + n_tex / 2
                 if 0 <= u < n_tex and 0 <= v < n_tex:
                     dots = tex[int(v), int(u)]
-            cos = min(1.0, cos)
+            cos = min(1.0, cos_row[i])
             falloff = 1.0 / (1.0 + (t / EMITTER_RANGE_M) ** 2)
             light = IR_GAIN * (
                 AMBIENT_IR * (0.4 + 0.6 * cos) + 1.6 * dots * falloff * (0.3 + 0.7 * cos)

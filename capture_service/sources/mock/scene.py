@@ -18,8 +18,6 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from capture_service.frames import Intrinsics
-
 F32 = npt.NDArray[np.float32]
 
 ROOM_MIN = np.array([-2.6, -0.6, 0.0])  # the room's inner walls, floor and ceiling
@@ -227,40 +225,3 @@ class Scene:
             s = shoulder + [sgn * 0.24, 0, 0]
             parts.append(Capsule(s, s + [0, -0.4 * sgn * swing, -0.62], 0.05, 0.55))  # arm
         return parts
-
-
-def bounding_sphere(prim: Primitive) -> tuple[npt.NDArray[np.float64], float]:
-    if isinstance(prim, Sphere):
-        return prim.center, prim.radius
-    mid = 0.5 * (prim.a + prim.b)
-    return mid, 0.5 * float(np.linalg.norm(prim.b - prim.a)) + prim.radius
-
-
-def screen_bbox(
-    prim: Primitive, T_rig_camera: npt.NDArray[np.float64], intr: Intrinsics
-) -> tuple[int, int, int, int] | None:
-    """Pixel box (x0, y0, x1, y1) that contains the primitive's image, or None if off screen."""
-    if isinstance(prim, Capsule):
-        boxes = [
-            screen_bbox(Sphere(e, prim.radius, 0.0), T_rig_camera, intr) for e in (prim.a, prim.b)
-        ]
-        box_a, box_b = boxes
-        if box_a is None or box_b is None:
-            return None if box_a is None and box_b is None else (0, 0, intr.width, intr.height)
-        (a0, a1, a2, a3), (b0, b1, b2, b3) = box_a, box_b
-        return min(a0, b0), min(a1, b1), max(a2, b2), max(a3, b3)
-    centre, radius = bounding_sphere(prim)
-    R, p = T_rig_camera[:3, :3], T_rig_camera[:3, 3]
-    c = R.T @ (centre - p)
-    if c[2] <= radius + 0.05:  # straddles or is behind the camera: cast the whole image
-        return (0, 0, intr.width, intr.height) if c[2] > -radius else None
-    spread = radius / math.sqrt(c[2] ** 2 - radius**2)
-    u, v = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
-    # a sphere's image is an ellipse stretched off-axis: widen the box by the off-axis angle
-    stretch = 1.0 + math.hypot(c[0], c[1]) / c[2]
-    ru, rv = intr.fx * spread * stretch + 2, intr.fy * spread * stretch + 2
-    x0, x1 = max(0, int(u - ru)), min(intr.width, int(u + ru) + 1)
-    y0, y1 = max(0, int(v - rv)), min(intr.height, int(v + rv) + 1)
-    if x0 >= x1 or y0 >= y1:
-        return None
-    return x0, y0, x1, y1
