@@ -68,13 +68,11 @@ class D415DepthModel:
         p = self.preset
         h, w = self.height, self.width
         # matching confidence: local IR contrast (12x12 window), at half resolution
-        small = cv2.resize(ir, (w // 2, h // 2), interpolation=cv2.INTER_AREA).astype(np.float32)
-        mean = cv2.blur(small, (6, 6))
-        mean_sq = cv2.blur(small * small, (6, 6))
-        contrast = np.asarray(cv2.sqrt(cv2.max(mean_sq - mean * mean, 0.0)), dtype=np.float32)
-        contrast += p.confidence_noise * self._upsampled_grid(rng, (w // 2, h // 2))
-        confident = (contrast > p.contrast_threshold).view(np.uint8)  # (H/2, W/2)
-        confident = np.asarray(cv2.resize(confident, (w, h), interpolation=cv2.INTER_NEAREST))
+        confident = np.empty((h, w), np.uint8)
+        _confidence(
+            ir, self._upsampled_grid(rng, (w // 2, h // 2)), p.confidence_noise,
+            p.contrast_threshold, confident,
+        )  # fmt: skip
         corr = self._upsampled_grid(rng, (w, h))
         # per-pixel randomness: contiguous cuts at fresh offsets from a pool drawn once
         fine_pool, uniform_pool = _noise_pools()
@@ -94,6 +92,65 @@ class D415DepthModel:
         errors spatially correlated."""
         grid = rng.standard_normal((self._low[1], self._low[0]), dtype=np.float32)
         return np.asarray(cv2.resize(grid, size), dtype=np.float32)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+def _confidence(
+    ir: npt.NDArray[np.uint8],
+    noise: F32,
+    noise_scale: float,
+    threshold: float,
+    out: npt.NDArray[np.uint8],
+) -> None:  # pragma: no cover - compiled
+    """Where the IR `(H, W)` has enough local contrast for stereo matching: `out` `(H, W)` is 1
+    where the standard deviation of the IR over a 12x12 window, plus `noise_scale` times the
+    correlated unit noise `noise` `(H/2, W/2)`, exceeds `threshold`. Computed at half
+    resolution (2x2 means, 6x6 windows, borders mirrored) in one pass with row buffers: the
+    same as OpenCV's resize + two blurs + sqrt, at a fraction of the memory traffic."""
+    big_h, big_w = ir.shape
+    h, w = big_h // 2, big_w // 2
+    f32 = np.float32
+    half = np.empty((h, w), np.float32)
+    pair = np.empty(2 * w, np.float32)
+    for i in range(h):
+        for x in range(2 * w):
+            pair[x] = f32(ir[2 * i, x]) + f32(ir[2 * i + 1, x])
+        for j in range(w):
+            half[i, j] = (pair[2 * j] + pair[2 * j + 1]) * f32(0.25)
+    col = np.empty(w + 5, np.float32)  # column sums of 6 rows, 3 mirrored columns left, 2 right
+    col_sq = np.empty(w + 5, np.float32)
+    flag = np.empty(w, np.uint8)
+    inv_n = f32(1.0 / 36.0)
+    thr, scale = f32(threshold), f32(noise_scale)
+    for i in range(h):
+        col[3 : w + 3] = 0.0
+        col_sq[3 : w + 3] = 0.0
+        for k in range(i - 3, i + 3):  # the window of rows i-3 .. i+2, as OpenCV anchors it
+            r = -k if k < 0 else (2 * h - 2 - k if k >= h else k)
+            for j in range(w):
+                v = half[r, j]
+                col[j + 3] += v
+                col_sq[j + 3] += v * v
+        for m in range(3):
+            col[2 - m], col_sq[2 - m] = col[4 + m], col_sq[4 + m]
+        col[w + 3], col_sq[w + 3] = col[w + 1], col_sq[w + 1]
+        col[w + 4], col_sq[w + 4] = col[w], col_sq[w]
+        for j in range(w):
+            s = col[j] + col[j + 1] + col[j + 2] + col[j + 3] + col[j + 4] + col[j + 5]
+            s2 = (
+                col_sq[j] + col_sq[j + 1] + col_sq[j + 2]
+                + col_sq[j + 3] + col_sq[j + 4] + col_sq[j + 5]
+            )  # fmt: skip
+            mean = s * inv_n
+            contrast = np.sqrt(max(s2 * inv_n - mean * mean, f32(0.0))) + scale * noise[i, j]
+            flag[j] = np.uint8(contrast > thr)
+        for y in range(2 * i, 2 * i + 2):
+            for x in range(2 * w):
+                out[y, x] = flag[x >> 1]
+    for y in range(2 * h, big_h):  # odd sizes: the last row and column copy their neighbour
+        out[y, :] = out[y - 1, :]
+    for x in range(2 * w, big_w):
+        out[:, x] = out[:, x - 1]
 
 
 @functools.cache
