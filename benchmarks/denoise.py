@@ -4,11 +4,17 @@ Configurations, all on the same exported model and the same sparse depth (60 % i
 - torch eager (fp32), the reference;
 - onnxruntime CPU with default session options (the baseline of the ratios);
 - onnxruntime CPU, all graph optimisations, 2 intra-op threads, sequential execution;
-- torch bf16 autocast + channels-last (uses AMX where the CPU has it).
-Also the fraction of the CPU's FP32 peak: 2 cores x 2 FMA x 16 lanes x 2 FLOP x clock.
+- torch bf16 autocast + channels-last (uses AMX where the CPU has it);
+- the same compiled by torch.compile (inductor, weights frozen): the mask arithmetic and the
+  ELUs fuse into the convolutions.
+Also the fraction of the CPU's FP32 peak: 2 cores x 2 FMA x 16 lanes x 2 FLOP x clock, and how
+far each configuration's output lies from onnxruntime's (mean and max over valid pixels, mm):
+bf16 keeps 8 bits of mantissa, about 1 cm at 3 m.
 
-    python benchmarks/denoise.py --model models/mock_supervised.onnx --checkpoint ckpt.pt \\
+    python benchmarks/denoise.py --model models/mock_supervised.onnx \\
         --out benchmarks/results/denoise.json
+
+(`--checkpoint` defaults to the model itself: the weights are read from the .onnx.)
 """
 
 from __future__ import annotations
@@ -58,7 +64,9 @@ def timed(fn: Any, repeats: int) -> dict[str, float]:
     }
 
 
-def bench(net: Any, model: Path, w: int, h: int, repeats: int, peak: float) -> dict[str, Any]:
+def bench(
+    net: Any, compile_net: bool, model: Path, w: int, h: int, repeats: int, peak: float
+) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     depth = (rng.random((1, 1, h, w)) * 4 + 0.5).astype(np.float32)
     mask = (rng.random((1, 1, h, w)) > 0.6).astype(np.float32)
@@ -66,25 +74,46 @@ def bench(net: Any, model: Path, w: int, h: int, repeats: int, peak: float) -> d
     feeds = {"depth": depth, "mask": mask}
     gmac = count_macs(net.net, h, w) / 1e9
     results: dict[str, dict[str, float]] = {}
+    outputs: dict[str, np.ndarray] = {}
+
+    def measure(name: str, fn: Any) -> None:
+        out = fn()
+        outputs[name] = np.asarray(out[0] if isinstance(out, list) else out.float().numpy())
+        results[name] = timed(fn, repeats)
+
     d_t, m_t = torch.from_numpy(depth), torch.from_numpy(mask)
     with torch.inference_mode():
-        results["torch eager fp32"] = timed(lambda: net(d_t, m_t), repeats)
+        measure("torch eager fp32", lambda: net(d_t, m_t))
     default = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
-    results["onnxruntime default"] = timed(lambda: default.run(None, feeds), repeats)
+    measure("onnxruntime default", lambda: default.run(None, feeds))
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.intra_op_num_threads = os.cpu_count() or 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     tuned = ort.InferenceSession(str(model), sess_options=opts, providers=["CPUExecutionProvider"])
-    results["onnxruntime all optimisations"] = timed(lambda: tuned.run(None, feeds), repeats)
+    measure("onnxruntime all optimisations", lambda: tuned.run(None, feeds))
     net_cl = net.to(memory_format=torch.channels_last)
     d_cl, m_cl = (
         d_t.to(memory_format=torch.channels_last),
         m_t.to(memory_format=torch.channels_last),
     )
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-        results["torch bf16 channels-last"] = timed(lambda: net_cl(d_cl, m_cl), repeats)
+        measure("torch bf16 channels-last", lambda: net_cl(d_cl, m_cl))
+    if compile_net:
+        torch._dynamo.reset()  # one static-shape compilation per size
+        compiled = torch.compile(net_cl, dynamic=False)
+        started = time.perf_counter()
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            compiled(d_cl, m_cl)  # compiles for this size
+            compile_s = time.perf_counter() - started
+            measure("torch bf16 channels-last, compiled", lambda: compiled(d_cl, m_cl))
+        results["torch bf16 channels-last, compiled"]["compile_s"] = compile_s
     net.to(memory_format=torch.contiguous_format)
+    valid = mask > 0
+    for name, out in outputs.items():
+        error_mm = 1000 * np.abs(out - outputs["onnxruntime default"])[valid]
+        results[name]["deviation_mean_mm"] = float(error_mm.mean())
+        results[name]["deviation_max_mm"] = float(error_mm.max())
     base = results["onnxruntime default"]["median_ms"]
     for r in results.values():
         r["ratio_to_ort_default"] = r["median_ms"] / base
@@ -97,18 +126,23 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--model", type=Path, required=True)
-    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--checkpoint", type=Path, help="weights for torch (default: --model)")
+    ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile config")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--sizes", default="640x360,1280x720")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count() or 1)
-    net, _ = load_checkpoint(args.checkpoint)
+    net, _ = load_checkpoint(args.checkpoint or args.model)
+    if not args.no_compile:
+        import torch._inductor.config as inductor_config
+
+        inductor_config.freezing = True  # weights become constants: conv + ELU fusion, prepacking
     peak = cpu_peak_gflops()
     rows = []
     for size in args.sizes.split(","):
         w, h = (int(v) for v in size.split("x"))
-        row = bench(net, args.model, w, h, args.repeats, peak)
+        row = bench(net, not args.no_compile, args.model, w, h, args.repeats, peak)
         rows.append(row)
         print(json.dumps(row, indent=2), flush=True)
     out = {
