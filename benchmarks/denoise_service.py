@@ -74,9 +74,10 @@ def run_case(denoiser: str, seconds: float) -> dict[str, object]:
     raw_pub: dict[tuple[str, int], tuple[int, int]] = {}  # (camera, set) -> (t_pub, t_sync)
     denoised: list[dict] = []
     counts: dict[str, int] = defaultdict(int)
-    with tempfile.TemporaryDirectory() as tmp, CaptureClient(
-        listen=[ep(client_port)], connect=[]
-    ) as client:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        CaptureClient(listen=[ep(client_port)], connect=[]) as client,
+    ):
         cfg = Path(tmp) / "rig.yaml"
         cfg.write_text(
             CONFIG.format(listen=ep(service_port), connect=ep(client_port), denoiser=denoiser)
