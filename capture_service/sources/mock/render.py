@@ -171,6 +171,19 @@ def _sphere_box(
     return x0, y0, x1, y1
 
 
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _ray(
+    rot: tuple[float, ...], xc: float, yc: float, norm: float
+) -> tuple[float, float, float]:  # pragma: no cover - compiled
+    """The unit ray in the rig frame of the pixel at normalised image coordinates (xc, yc);
+    `rot` is the camera's rotation, row by row, and norm = |(xc, yc, 1)|."""
+    return (
+        (rot[0] * xc + rot[1] * yc + rot[2]) / norm,
+        (rot[3] * xc + rot[4] * yc + rot[5]) / norm,
+        (rot[6] * xc + rot[7] * yc + rot[8]) / norm,
+    )
+
+
 @numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _cast(
     R: npt.NDArray[np.float64],
@@ -208,10 +221,9 @@ def _cast(
     r2 = radius * radius
     inv_r = 1.0 / radius
     n_tex = tex.shape[0]
-    # scalars rather than array reads in the loops, so that nothing aliases the outputs
-    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
-    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
-    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    # a tuple of scalars rather than array reads in the loops, so that nothing aliases the
+    # outputs
+    rot = (R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2])
     ba0, ba1, ba2 = ba[0], ba[1], ba[2]
     oa0, oa1, oa2 = oa[0], oa[1], oa[2]
     ob0, ob1, ob2 = ob[0], ob[1], ob[2]
@@ -225,9 +237,7 @@ def _cast(
         for i in range(n):
             xc = (x0 + i - cx) / fx
             norm = np.sqrt(xc * xc + yc * yc + 1.0)
-            dx = (r00 * xc + r01 * yc + r02) / norm
-            dy = (r10 * xc + r11 * yc + r12) / norm
-            dz = (r20 * xc + r21 * yc + r22) / norm
+            dx, dy, dz = _ray(rot, xc, yc, norm)
             rdoa = dx * oa0 + dy * oa1 + dz * oa2
             if capsule:  # the same every pixel: the compiler moves it out of the loop
                 bard = dx * ba0 + dy * ba1 + dz * ba2
@@ -272,10 +282,7 @@ def _cast(
                 continue
             depth[y, x] = np.uint16(mm)
             # the surface point lit by the projector: which dot (if any) lands there
-            xc = (x - cx) / fx
-            dx = (r00 * xc + r01 * yc + r02) / norm
-            dy = (r10 * xc + r11 * yc + r12) / norm
-            dz = (r20 * xc + r21 * yc + r22) / norm
+            dx, dy, dz = _ray(rot, (x - cx) / fx, yc, norm)
             px = origin[0] + t * dx - projector[0]
             py = origin[1] + t * dy - projector[1]
             pz = origin[2] + t * dz - projector[2]
