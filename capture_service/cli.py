@@ -39,6 +39,21 @@ def _add_zenoh_flags(p: argparse.ArgumentParser, listen_default: str) -> None:
     )
 
 
+def _add_engine_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--engine",
+        choices=["onnxruntime", "openvino"],
+        default="onnxruntime",
+        help="what runs the network (onnxruntime; openvino is faster on CPUs)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=["fp32", "bf16"],
+        default="fp32",
+        help="bf16: engine openvino on CPUs with AMX / AVX-512 BF16, about twice as fast (fp32)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="capture-service",
@@ -149,8 +164,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE.onnx",
         help="the model (default: the one shipped in models/)",
     )
-    denoise.add_argument("--providers", default="cpu", help="e.g. tensorrt,cuda,cpu (cpu)")
-    denoise.add_argument("--threads", type=int, metavar="N", help="onnxruntime threads")
+    _add_engine_flags(denoise)
+    denoise.add_argument(
+        "--providers", default="cpu", help="onnxruntime providers, e.g. tensorrt,cuda,cpu (cpu)"
+    )
+    denoise.add_argument("--threads", type=int, metavar="N", help="inference threads")
     denoise.add_argument("--rig", default="*", help="rig name (all rigs)")
     denoise.add_argument("--prefix", default="capture")
     denoise.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -179,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluate.add_argument("model", type=Path, metavar="MODEL.onnx")
     evaluate.add_argument("--frames", type=int, default=10, help="frames per camera")
+    _add_engine_flags(evaluate)
     evaluate.add_argument(
         "--update-card", action="store_true", help="write the figures into the model card"
     )
@@ -435,7 +454,13 @@ def cmd_denoise(args: argparse.Namespace) -> int:
     from capture_service.denoise.worker import DenoiseWorker
     from capture_service.transport.session import build_config, client_settings, open_session
 
-    denoiser = Denoiser(args.model, providers=args.providers.split(","), threads=args.threads)
+    denoiser = Denoiser(
+        args.model,
+        engine=args.engine,
+        precision=args.precision,
+        providers=args.providers.split(","),
+        threads=args.threads,
+    )
     settings = client_settings(connect=args.connect, listen=args.listen)
     conf = build_config(settings, config_file=args.zenoh_config)
     session = open_session(conf)
@@ -475,7 +500,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from capture_service.denoise.evaluation import evaluate
 
-    metrics = evaluate(args.model, frames_per_camera=args.frames)
+    if args.update_card and args.precision != "fp32":
+        raise UserError(
+            "--update-card records the model's own (fp32) errors; leave out --precision bf16"
+        )
+    metrics = evaluate(
+        args.model, frames_per_camera=args.frames, engine=args.engine, precision=args.precision
+    )
     print(json.dumps(metrics, indent=2))
     if args.update_card:
         card_path = args.model.with_suffix(".json")

@@ -173,17 +173,33 @@ class DenoiserConfig(_Model):
     model: Path | None = Field(
         None, description="The .onnx model (its .json model card beside it)."
     )
+    engine: Literal["onnxruntime", "openvino"] = Field(
+        "onnxruntime",
+        description="What runs the network: onnxruntime (the reference; GPU providers) or the "
+        "OpenVINO runtime (CPU only, faster there; the openvino extra).",
+    )
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="bf16 (engine openvino, on CPUs with AMX or AVX-512 BF16) is about twice "
+        "as fast as fp32 and moves depth by a few millimetres.",
+    )
     providers: list[str] = Field(
         default_factory=lambda: ["cpu"],
-        description="Execution providers in order of preference: tensorrt, cuda, openvino, cpu.",
+        description="onnxruntime execution providers in order of preference: tensorrt, cuda, "
+        "openvino, cpu.",
     )
-    threads: int | None = Field(None, ge=1, description="onnxruntime intra-op threads per worker.")
+    threads: int | None = Field(None, ge=1, description="Inference threads per worker (1).")
     workers: int = Field(1, ge=1, le=16, description="Parallel denoise workers.")
 
     @model_validator(mode="after")
     def _needs_model(self) -> DenoiserConfig:
         if self.enabled and self.kind == "onnx" and self.model is None:
             raise ValueError("denoiser.enabled with kind onnx needs denoiser.model (a .onnx file)")
+        if self.precision == "bf16" and self.engine != "openvino":
+            raise ValueError(
+                "denoiser.precision bf16 needs denoiser.engine openvino (onnxruntime has no "
+                "bf16 convolutions on CPUs)"
+            )
         return self
 
 

@@ -14,7 +14,7 @@ from capture_service import __version__
 from capture_service.config import ServiceConfig, dump_config
 from capture_service.denoise.baselines import BilateralDenoiser
 from capture_service.denoise.runtime import Denoiser
-from capture_service.denoise.stage import DenoiseStage, DepthDenoiser
+from capture_service.denoise.stage import WORKER_NICE, DenoiseStage, DepthDenoiser
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
@@ -118,9 +118,14 @@ class CaptureService:
             cam = self.config.cameras[0]
             denoiser = Denoiser(
                 dcfg.model,
+                engine=dcfg.engine,
+                precision=dcfg.precision,
                 providers=dcfg.providers,
-                # one thread each by default: inference then runs in the (niced) worker thread
+                # one thread per worker by default, and the engine's threads run niced like the
+                # workers: capture keeps its rate, denoising takes what CPU is left
                 threads=dcfg.threads or 1,
+                streams=dcfg.workers,
+                nice=WORKER_NICE,
                 warmup_shape=(cam.height, cam.width),
             )
         if self.rerun_spec.mode != "none":

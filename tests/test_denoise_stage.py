@@ -52,7 +52,18 @@ def test_a_slow_denoiser_skips_old_sets_and_never_queues(tiny_model):
 
 
 @pytest.mark.slow
-def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, service_process):
+@pytest.mark.parametrize(
+    "engine",
+    [
+        "{}",
+        # OpenVINO in bf16 with two workers: two streams of one thread each
+        "{engine: openvino, precision: bf16, workers: 2}",
+    ],
+    ids=["onnxruntime", "openvino-bf16"],
+)
+def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, service_process, engine):
+    if "openvino" in engine:
+        pytest.importorskip("openvino")
     client_port, service_port = free_port(), free_port()
     cfg = tmp_path / "rig.yaml"
     cfg.write_text(
@@ -60,7 +71,8 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, servi
         "cameras:\n" + "".join(
             f"  - {{name: cam{i}, serial: S{i}, sync_role: {'master' if i == 0 else 'slave'}}}\n"
             for i in range(4)
-        ) + f"denoiser: {{enabled: true, model: '{tiny_model}'}}\nstatus_interval_s: 0.5\n"
+        ) + f"denoiser: {{enabled: true, model: '{tiny_model}', {engine[1:-1]}}}\n"
+        "status_interval_s: 0.5\n"
     )  # fmt: skip
     with CaptureClient(listen=[endpoint(client_port)], connect=[]) as client:
         collector = Collector(client, "capture/mock/**", keep_every=1)
@@ -96,6 +108,11 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, servi
     statuses = [m.data for m in collector.json if m.key == "capture/mock/status"]
     d = statuses[-1]["denoiser"]
     assert d["enabled"] is True and d["frames_done"] > 0 and d["model"].startswith("tiny@")
+    if "openvino" in engine:
+        assert d["providers"][0].startswith("OpenVINO CPU")
+        assert d["model"].endswith("+bf16") == (d["providers"] == ["OpenVINO CPU (bf16)"])
+    else:
+        assert d["providers"] == ["CPUExecutionProvider"]
     err = d["error_vs_truth"]
     assert err["raw"]["mae_mm"] > 0 and err["denoised"]["mae_mm"] > 0
     assert "denoised" in service.output and "MAE vs truth" in service.output
@@ -109,7 +126,8 @@ def test_stand_alone_worker_denoises_a_running_service(tiny_model, service_proce
     service_port, worker_port = free_port(), free_port()
     service = service_process("run", "--duration", "40", "--listen", endpoint(service_port))
     worker = service_process(
-        "denoise", "--model", str(tiny_model), "--connect", endpoint(service_port),
+        "denoise", "--model", str(tiny_model), "--engine", "openvino",
+        "--connect", endpoint(service_port),
         "--listen", endpoint(worker_port), "--duration", "40",
     )  # fmt: skip
     raw_meta: dict[tuple[str, int], dict] = {}

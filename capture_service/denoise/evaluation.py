@@ -26,10 +26,15 @@ def mock_rig(seed: int) -> MockRig:
     return MockRig(config)
 
 
-def evaluate(model_path: Path, frames_per_camera: int = 10) -> dict[str, Any]:
+def evaluate(
+    model_path: Path,
+    frames_per_camera: int = 10,
+    engine: str = "onnxruntime",
+    precision: str = "fp32",
+) -> dict[str, Any]:
     """MAE / RMSE (mm) of raw, bilateral, librealsense's filters (where pyrealsense2 loads)
-    and the model against the clean depth, over pixels valid in the raw frame and the truth, on
-    held-out mock frames (another seed)."""
+    and the model (run by `engine` in `precision`) against the clean depth, over pixels valid
+    in the raw frame and the truth, on held-out mock frames (another seed)."""
     denoisers: dict[str, DepthDenoiser] = {"bilateral": BilateralDenoiser()}
     try:
         from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser
@@ -37,7 +42,8 @@ def evaluate(model_path: Path, frames_per_camera: int = 10) -> dict[str, Any]:
         denoisers["realsense"] = RealSenseFilterDenoiser()
     except RealSenseUnavailable as exc:
         log.warning("leaving out librealsense's filters: %s", exc)
-    denoisers["model"] = Denoiser(model_path)
+    model = Denoiser(model_path, engine=engine, precision=precision)
+    denoisers["model"] = model
     rig = mock_rig(HELD_OUT_SEED)
     sums = {k: [0.0, 0.0] for k in ("raw", *denoisers)}
     pixels = 0
@@ -63,6 +69,7 @@ def evaluate(model_path: Path, frames_per_camera: int = 10) -> dict[str, Any]:
     return {
         "held_out": f"mock rig seed {HELD_OUT_SEED}, 4 cameras x {frames_per_camera} frames, 640x360",
         "pixels": pixels,
+        "model_run_by": model.providers,
         **{
             k: {"mae_mm": round(a / pixels, 2), "rmse_mm": round(float(np.sqrt(b / pixels)), 2)}
             for k, (a, b) in sums.items()

@@ -1,4 +1,5 @@
-"""Loads a denoiser model (`.onnx` + model card) and runs it with onnxruntime.
+"""Loads a denoiser model (`.onnx` + model card) and runs it with onnxruntime (the reference)
+or the OpenVINO runtime (faster on CPUs, and bf16 where the CPU has it).
 
 The model card is checked before the model is trusted: it must exist beside the `.onnx`, and
 the file's sha256 must match it, so a truncated copy or a swapped file is a clear start-up
@@ -10,10 +11,14 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
+import threading
 import time
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -23,6 +28,11 @@ from capture_service.errors import UserError
 from capture_service.frames import check_z16
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+ENGINES = ("onnxruntime", "openvino")
+PRECISIONS = ("fp32", "bf16")
 
 # config names -> onnxruntime providers, in the order they are preferred
 PROVIDERS = {
@@ -95,12 +105,152 @@ def choose_providers(wanted: list[str]) -> list[str]:
     return chosen
 
 
+class _OnnxRuntimeEngine:
+    """The reference engine: one onnxruntime session, shared by every calling thread."""
+
+    def __init__(self, path: Path, providers: list[str], threads: int | None) -> None:
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if threads:
+            options.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(
+                str(path), sess_options=options, providers=choose_providers(providers)
+            )
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ModelError(f"{path}: onnxruntime cannot load the model ({exc})") from None
+        self.providers: list[str] = self.session.get_providers()
+        self.precision = "fp32"
+        self.input_names = {i.name for i in self.session.get_inputs()}
+
+    def run(self, depth: npt.NDArray[np.float32], mask: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:  # fmt: skip
+        (out,) = self.session.run(["denoised"], {"depth": depth, "mask": mask})
+        return np.asarray(out, dtype=np.float32)
+
+
+class _OpenVinoEngine:
+    """The same ONNX model run by the OpenVINO runtime on the CPU.
+
+    Faster than onnxruntime on x86 CPUs, and the only engine here with bf16 convolutions
+    (AMX, AVX-512 BF16). A model is compiled once per input shape (a quarter of a second),
+    because fixed shapes run markedly faster than dynamic ones (at 640x360 on two cores: 156
+    against 224 ms in fp32, 73 against 162 in bf16); the last `SHAPES_KEPT` shapes stay
+    compiled. Each calling thread has its own infer request, and `streams` requests run at once.
+    """
+
+    SHAPES_KEPT = 8
+
+    def __init__(self, path: Path, precision: str, threads: int | None, streams: int) -> None:
+        # the runtime sends nothing, but its package ships a telemetry client: keep it off
+        os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
+        try:
+            import openvino
+        except ImportError:
+            raise ModelError(
+                "engine openvino needs the openvino package: "
+                "pip install 'capture-service[openvino]' (or choose engine onnxruntime)"
+            ) from None
+        self._ov = openvino
+        self.core = openvino.Core()
+        try:
+            self.model = self.core.read_model(str(path))
+        except Exception as exc:  # OpenVINO raises RuntimeError subclasses of its own
+            raise ModelError(f"{path}: OpenVINO cannot read the model ({exc})") from None
+        self.input_names = {i.get_any_name() for i in self.model.inputs}
+        self.config: dict[str, Any] = {
+            "INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
+            "PERFORMANCE_HINT": "LATENCY",
+            "NUM_STREAMS": streams,
+        }
+        if threads:
+            self.config["INFERENCE_NUM_THREADS"] = threads * streams
+        self._compiled: OrderedDict[tuple[int, ...], Any] = OrderedDict()
+        self._lock = threading.Lock()
+        self._local = threading.local()
+        self.precision = precision
+        self.providers = [f"OpenVINO CPU ({precision})"]
+
+    def _compiled_for(self, shape: tuple[int, ...]) -> Any:
+        with self._lock:
+            compiled = self._compiled.get(shape)
+            if compiled is not None:
+                self._compiled.move_to_end(shape)
+            else:
+                model = self.model.clone()
+                model.reshape({"depth": list(shape), "mask": list(shape)})
+                compiled = self.core.compile_model(model, "CPU", self.config)
+                runs_bf16 = compiled.get_property("INFERENCE_PRECISION_HINT") == self._ov.Type.bf16
+                if self.precision == "bf16" and not runs_bf16:
+                    log.warning("this CPU has no bf16 arithmetic: OpenVINO runs the model in fp32")
+                self.precision = "bf16" if runs_bf16 else "fp32"
+                self.providers = [f"OpenVINO CPU ({self.precision})"]
+                self._compiled[shape] = compiled
+                while len(self._compiled) > self.SHAPES_KEPT:
+                    self._compiled.popitem(last=False)
+            return compiled
+
+    def run(self, depth: npt.NDArray[np.float32], mask: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:  # fmt: skip
+        requests: OrderedDict[tuple[int, ...], Any] = self._local.__dict__.setdefault(
+            "requests", OrderedDict()
+        )
+        request = requests.get(depth.shape)
+        if request is not None:
+            requests.move_to_end(depth.shape)
+        else:
+            request = requests[depth.shape] = self._compiled_for(depth.shape).create_infer_request()
+            while len(requests) > self.SHAPES_KEPT:
+                requests.popitem(last=False)
+        out = request.infer({"depth": depth, "mask": mask})[0]
+        return np.array(out, dtype=np.float32)  # a copy: the request reuses its output buffer
+
+
+def _lowered(nice: int | None, build: Callable[[], T]) -> T:
+    """`build()`, run in a thread of lowered priority when `nice` is given: the thread pools an
+    engine starts inherit it, so inference does not compete with capture on a small host."""
+    if nice is None:
+        return build()
+    result: list[T] = []
+    error: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        except (AttributeError, OSError):  # not on Linux, or not allowed
+            log.debug("could not lower the engine threads' priority", exc_info=True)
+        try:
+            result.append(build())
+        except BaseException as exc:
+            error.append(exc)
+
+    thread = threading.Thread(target=target, name="denoiser-load")
+    thread.start()
+    thread.join()
+    if error:
+        raise error[0]
+    return result[0]
+
+
 class Denoiser:
-    """One loaded model. `denoise()` is safe to call from several threads."""
+    """One loaded model. `denoise()` is safe to call from several threads.
+
+    Engines: onnxruntime (the reference; execution providers from `providers`, so CUDA or
+    TensorRT on a GPU host) or openvino (CPU; fp32 or bf16). `threads` is per concurrent
+    caller; `streams` is how many callers the openvino engine runs at once.
+    """
 
     def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int | None = None,
-                 warmup_shape: tuple[int, int] = (360, 640)) -> None:  # fmt: skip
+                 warmup_shape: tuple[int, int] = (360, 640), engine: str = "onnxruntime",
+                 precision: str = "fp32", streams: int = 1, nice: int | None = None) -> None:  # fmt: skip
         path = Path(path)
+        if engine not in ENGINES:
+            raise ModelError(f"unknown engine {engine!r}; choose from {list(ENGINES)}")
+        if precision not in PRECISIONS:
+            raise ModelError(f"unknown precision {precision!r}; choose from {list(PRECISIONS)}")
+        if precision == "bf16" and engine != "openvino":
+            raise ModelError(
+                "precision bf16 needs engine openvino (onnxruntime has no bf16 convolutions "
+                "on CPUs); use precision fp32 or engine openvino"
+            )
         if not path.is_file():
             raise ModelError(f"{path}: model file not found")
         self.card = ModelCard.load(path)
@@ -110,28 +260,35 @@ class Denoiser:
                 f"{path}: sha256 {actual[:12]}… does not match its model card ({self.card.sha256[:12]}…);"
                 " the file is truncated or not the model the card describes: export it again"
             )
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if threads:
-            options.intra_op_num_threads = threads
-        try:
-            self.session = ort.InferenceSession(
-                str(path), sess_options=options, providers=choose_providers(providers or ["cpu"])
-            )
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise ModelError(f"{path}: onnxruntime cannot load the model ({exc})") from None
-        self.providers = self.session.get_providers()
-        self.model_id = f"{self.card.name}@{self.card.sha256[:12]}"
-        names = {i.name for i in self.session.get_inputs()}
-        if names != {"depth", "mask"}:
-            raise ModelError(f"{path}: model inputs are {sorted(names)}, expected depth and mask")
-        t0 = time.perf_counter()
-        self.denoise(np.full(warmup_shape, 1500, np.uint16), 0.001)  # warm-up
+        self.engine_name = engine
+
+        def load() -> _OnnxRuntimeEngine | _OpenVinoEngine:
+            built: _OnnxRuntimeEngine | _OpenVinoEngine
+            if engine == "openvino":
+                built = _OpenVinoEngine(path, precision, threads, streams)
+            else:
+                built = _OnnxRuntimeEngine(path, providers or ["cpu"], threads)
+            if built.input_names != {"depth", "mask"}:
+                raise ModelError(
+                    f"{path}: model inputs are {sorted(built.input_names)}, expected depth and mask"
+                )
+            t0 = time.perf_counter()
+            batch = np.full((1, 1, *warmup_shape), 1.5, np.float32)
+            built.run(batch, np.ones_like(batch))  # warm-up (and, for openvino, compile)
+            self.warmup_ms = 1000 * (time.perf_counter() - t0)
+            return built
+
+        self._engine = _lowered(nice, load)
+        self.providers = self._engine.providers
+        self.precision = self._engine.precision
+        # bf16 changes the output (by millimetres): say so wherever the model is named
+        suffix = "+bf16" if self.precision == "bf16" else ""
+        self.model_id = f"{self.card.name}@{self.card.sha256[:12]}{suffix}"
         log.info(
             "denoiser %s on %s (warm-up %.0f ms)",
             self.model_id,
             ", ".join(self.providers),
-            1000 * (time.perf_counter() - t0),
+            self.warmup_ms,
         )
 
     def denoise_metres(self, depth_m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
@@ -147,7 +304,7 @@ class Denoiser:
         lo, hi = self.card.depth_clip_m
         mask = (batch > 0).astype(np.float32)
         clipped = np.clip(batch, lo, hi) * mask
-        (out,) = self.session.run(["denoised"], {"depth": clipped, "mask": mask})
+        out = self._engine.run(clipped, mask)
         out = np.clip(out, lo, hi) * mask
         return out if depth_m.ndim == 4 else out[0, 0]
 

@@ -1,0 +1,156 @@
+"""The OpenVINO engine against the onnxruntime reference, on the shipped model."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+
+import cv2
+import numpy as np
+import pytest
+from conftest import SHARED_DATA
+
+openvino = pytest.importorskip("openvino")
+
+from capture_service.cli import DEFAULT_MODEL, main  # noqa: E402
+from capture_service.config import DenoiserConfig  # noqa: E402
+from capture_service.denoise.runtime import Denoiser, ModelError  # noqa: E402
+
+REAL_FRAME = SHARED_DATA / "d415_real" / "0_M11_depth_0.png"
+HAS_BF16 = "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return Denoiser(DEFAULT_MODEL)
+
+
+@pytest.fixture(scope="module")
+def fp32():
+    return Denoiser(DEFAULT_MODEL, engine="openvino", threads=2)
+
+
+def sparse_depth(shape, seed=0):
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.4, 6.0, shape).astype(np.float32)
+    depth[rng.random(shape) < 0.6] = 0  # 60 % invalid, as on a D415
+    return depth
+
+
+def real_frame_m():
+    mm = cv2.imread(str(REAL_FRAME), cv2.IMREAD_UNCHANGED)
+    assert mm is not None and mm.dtype == np.uint16
+    return mm.astype(np.float32) / 1000.0
+
+
+@pytest.mark.parametrize("shape", [(360, 640), (1, 1, 120, 200), (2, 1, 96, 128), (37, 51)])
+def test_fp32_matches_onnxruntime_on_sparse_depth(reference, fp32, shape):
+    depth = sparse_depth(shape)
+    ref, out = reference.denoise_metres(depth), fp32.denoise_metres(depth)
+    assert out.shape == depth.shape
+    assert np.abs(out - ref).max() < 1e-4
+    assert np.array_equal(out == 0, depth == 0)
+    assert fp32.providers == ["OpenVINO CPU (fp32)"] and fp32.precision == "fp32"
+    assert fp32.model_id == reference.model_id  # the same output: the same name
+
+
+def test_fp32_matches_onnxruntime_on_a_real_d415_frame(reference, fp32):
+    depth = real_frame_m()
+    ref, out = reference.denoise_metres(depth), fp32.denoise_metres(depth)
+    assert np.abs(out - ref).max() < 1e-4
+    # the model does change the frame: a match of two no-ops would prove nothing
+    valid = depth > 0
+    assert np.abs(out - depth)[valid].mean() > 1e-3
+
+
+def test_concurrent_callers_each_get_their_own_answer(fp32):
+    frames = [sparse_depth((96, 160), seed) for seed in range(4)]
+    expected = [fp32.denoise_metres(f) for f in frames]
+    got: dict[int, list[np.ndarray]] = {i: [] for i in range(4)}
+
+    def work(i: int) -> None:
+        for _ in range(3):
+            got[i].append(fp32.denoise_metres(frames[i]))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i in range(4):
+        assert all(np.array_equal(g, expected[i]) for g in got[i])
+
+
+@pytest.mark.skipif(not HAS_BF16, reason="this CPU has no bf16 arithmetic")
+def test_bf16_is_close_to_fp32_and_says_what_it_is(reference):
+    bf16 = Denoiser(DEFAULT_MODEL, engine="openvino", precision="bf16", threads=2)
+    assert bf16.precision == "bf16" and bf16.providers == ["OpenVINO CPU (bf16)"]
+    assert bf16.model_id == reference.model_id + "+bf16"
+    depth_mm = (real_frame_m() * 1000).astype(np.uint16)
+    ref, out = reference.denoise(depth_mm, 0.001), bf16.denoise(depth_mm, 0.001)
+    assert np.array_equal(out == 0, depth_mm == 0)
+    valid = depth_mm > 0
+    deviation = np.abs(out.astype(np.int32) - ref)[valid]
+    # bf16 keeps 8 bits of mantissa: millimetres, not centimetres, and not nothing
+    assert 0 < deviation.mean() < 10
+
+
+def test_bf16_without_the_openvino_engine_is_refused():
+    with pytest.raises(ModelError, match="bf16 needs engine openvino"):
+        Denoiser(DEFAULT_MODEL, precision="bf16")
+    with pytest.raises(ModelError, match="unknown engine"):
+        Denoiser(DEFAULT_MODEL, engine="tensorflow")
+    with pytest.raises(ValueError, match=r"bf16 needs denoiser\.engine openvino"):
+        DenoiserConfig(enabled=True, model=DEFAULT_MODEL, precision="bf16")
+
+
+def test_a_missing_openvino_package_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "openvino", None)  # what `import openvino` sees uninstalled
+    with pytest.raises(ModelError, match=r"pip install 'capture-service\[openvino\]'"):
+        Denoiser(DEFAULT_MODEL, engine="openvino")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread priority is Linux's")
+def test_engine_threads_run_at_the_priority_asked_for():
+    # a fresh process: the engine's thread pools are per process, and this one has them already
+    code = f"""
+import os, threading
+import numpy as np
+from capture_service.denoise.runtime import Denoiser
+
+def nice_by_thread():
+    out = {{}}
+    for tid in os.listdir("/proc/self/task"):
+        with open(f"/proc/self/task/{{tid}}/stat") as f:
+            out[int(tid)] = int(f.read().rsplit(")", 1)[1].split()[16])
+    return out
+
+before = nice_by_thread()
+den = Denoiser({str(DEFAULT_MODEL)!r}, engine="openvino", threads=2, nice=7, warmup_shape=(64, 64))
+den.denoise_metres(np.ones((64, 64), np.float32))
+started = {{t: n for t, n in nice_by_thread().items() if t not in before}}
+assert started, "the engine started no threads of its own"
+assert set(started.values()) == {{7}}, started
+me = threading.get_native_id()
+assert nice_by_thread()[me] == before[me]  # the caller's own priority is untouched
+"""
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
+def test_evaluate_runs_the_chosen_engine(capsys):
+    args = ["evaluate", str(DEFAULT_MODEL), "--frames", "1", "--engine", "openvino"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert '"OpenVINO CPU (fp32)"' in out
+    assert main([*args, "--precision", "bf16", "--update-card"]) == 2
+    assert "--update-card records the model's own (fp32) errors" in capsys.readouterr().err
+
+
+def test_many_shapes_keep_a_bounded_number_compiled(fp32, reference):
+    kept = fp32._engine.SHAPES_KEPT
+    for k in range(kept + 3):
+        depth = sparse_depth((16, 16 + 8 * k), seed=k)
+        assert np.abs(fp32.denoise_metres(depth) - reference.denoise_metres(depth)).max() < 1e-4
+    assert len(fp32._engine._compiled) == kept
