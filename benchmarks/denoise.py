@@ -6,7 +6,9 @@ Configurations, all on the same exported model and the same sparse depth (60 % i
 - onnxruntime CPU, all graph optimisations, 2 intra-op threads, sequential execution;
 - torch bf16 autocast + channels-last (uses AMX where the CPU has it);
 - the same compiled by torch.compile (inductor, weights frozen): the mask arithmetic and the
-  ELUs fuse into the convolutions.
+  ELUs fuse into the convolutions;
+- the service's OpenVINO engine (`denoiser.engine: openvino`), fp32 and bf16: the OpenVINO
+  runtime with the input shape fixed, all cores, one stream.
 Also the fraction of the CPU's FP32 peak: 2 cores x 2 FMA x 16 lanes x 2 FLOP x clock, and how
 far each configuration's output lies from onnxruntime's (mean and max over valid pixels, mm):
 bf16 keeps 8 bits of mantissa, about 1 cm at 3 m.
@@ -35,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import onnxruntime as ort
 import torch
 
+from capture_service.denoise.runtime import Denoiser
 from capture_service.training.export import load_checkpoint
 from capture_service.training.network import count_macs
 
@@ -65,7 +68,14 @@ def timed(fn: Any, repeats: int) -> dict[str, float]:
 
 
 def bench(
-    net: Any, compile_net: bool, model: Path, w: int, h: int, repeats: int, peak: float
+    net: Any,
+    compile_net: bool,
+    openvino: bool,
+    model: Path,
+    w: int,
+    h: int,
+    repeats: int,
+    peak: float,
 ) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     depth = (rng.random((1, 1, h, w)) * 4 + 0.5).astype(np.float32)
@@ -78,7 +88,9 @@ def bench(
 
     def measure(name: str, fn: Any) -> None:
         out = fn()
-        outputs[name] = np.asarray(out[0] if isinstance(out, list) else out.float().numpy())
+        if isinstance(out, torch.Tensor):
+            out = out.float().numpy()
+        outputs[name] = np.asarray(out[0] if isinstance(out, list) else out)
         results[name] = timed(fn, repeats)
 
     d_t, m_t = torch.from_numpy(depth), torch.from_numpy(mask)
@@ -109,6 +121,13 @@ def bench(
             measure("torch bf16 channels-last, compiled", lambda: compiled(d_cl, m_cl))
         results["torch bf16 channels-last, compiled"]["compile_s"] = compile_s
     net.to(memory_format=torch.contiguous_format)
+    if openvino:
+        for precision in ("fp32", "bf16"):
+            engine = Denoiser(
+                model, engine="openvino", precision=precision, threads=os.cpu_count() or 1,
+                warmup_shape=(h, w),
+            )._engine  # fmt: skip
+            measure(f"openvino {precision}", lambda e=engine: e.run(depth, mask))
     valid = mask > 0
     for name, out in outputs.items():
         error_mm = 1000 * np.abs(out - outputs["onnxruntime default"])[valid]
@@ -138,11 +157,21 @@ def main() -> None:
         import torch._inductor.config as inductor_config
 
         inductor_config.freezing = True  # weights become constants: conv + ELU fusion, prepacking
+    try:
+        import openvino
+
+        openvino_version: str | None = openvino.__version__
+    except ImportError:
+        openvino_version = None
+        print("openvino is not installed: leaving out its configurations", file=sys.stderr)
     peak = cpu_peak_gflops()
     rows = []
     for size in args.sizes.split(","):
         w, h = (int(v) for v in size.split("x"))
-        row = bench(net, not args.no_compile, args.model, w, h, args.repeats, peak)
+        row = bench(
+            net, not args.no_compile, openvino_version is not None, args.model, w, h,
+            args.repeats, peak,
+        )  # fmt: skip
         rows.append(row)
         print(json.dumps(row, indent=2), flush=True)
     out = {
@@ -152,6 +181,7 @@ def main() -> None:
         "cpu_fp32_peak_gflops": peak,
         "onnxruntime": ort.__version__,
         "torch": torch.__version__,
+        "openvino": openvino_version,
         "repeats": args.repeats,
         "rows": rows,
     }

@@ -52,6 +52,20 @@ CASES = {
     "network (onnxruntime CPU), 2 workers": (
         f"{{enabled: true, kind: onnx, model: '{MODEL}', workers: 2}}"
     ),
+    "network (OpenVINO fp32), 1 worker": (
+        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino}}"
+    ),
+    "network (OpenVINO bf16), 1 worker": (
+        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino, precision: bf16}}"
+    ),
+    "network (OpenVINO bf16), 2 workers": (
+        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino, precision: bf16,"
+        " workers: 2}"
+    ),
+    "network (OpenVINO bf16, 2 threads), 1 worker": (
+        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino, precision: bf16,"
+        " threads: 2}"
+    ),
 }
 
 
