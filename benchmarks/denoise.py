@@ -8,7 +8,9 @@ Configurations, all on the same exported model and the same sparse depth (60 % i
 - the same compiled by torch.compile (inductor, weights frozen): the mask arithmetic and the
   ELUs fuse into the convolutions;
 - the service's OpenVINO engine (`denoiser.engine: openvino`), fp32 and bf16: the OpenVINO
-  runtime with the input shape fixed, all cores, one stream.
+  runtime with the input shape fixed, all cores, one stream;
+- on a GPU host, the service's onnxruntime engine with each GPU provider that this
+  onnxruntime build has (TensorRT, CUDA; the `onnxruntime-gpu` wheel), host copies included.
 Also the fraction of the CPU's FP32 peak: 2 cores x 2 FMA x 16 lanes x 2 FLOP x clock, and how
 far each configuration's output lies from onnxruntime's (mean and max over valid pixels, mm):
 bf16 keeps 8 bits of mantissa, about 1 cm at 3 m.
@@ -37,9 +39,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import onnxruntime as ort
 import torch
 
-from capture_service.denoise.runtime import Denoiser
+from capture_service.denoise.runtime import PROVIDERS, Denoiser
 from capture_service.training.export import load_checkpoint
 from capture_service.training.network import count_macs
+
+GPU_PROVIDERS = {k: PROVIDERS[k] for k in ("tensorrt", "cuda")}
 
 
 def cpu_peak_gflops() -> float:
@@ -71,6 +75,7 @@ def bench(
     net: Any,
     compile_net: bool,
     openvino: bool,
+    gpu_providers: list[str],
     model: Path,
     w: int,
     h: int,
@@ -128,6 +133,9 @@ def bench(
                 warmup_shape=(h, w),
             )._engine  # fmt: skip
             measure(f"openvino {precision}", lambda e=engine: e.run(depth, mask))
+    for provider in gpu_providers:
+        engine = Denoiser(model, providers=[provider], warmup_shape=(h, w))._engine
+        measure(f"onnxruntime {provider}", lambda e=engine: e.run(depth, mask))
     valid = mask > 0
     for name, out in outputs.items():
         error_mm = 1000 * np.abs(out - outputs["onnxruntime default"])[valid]
@@ -164,13 +172,17 @@ def main() -> None:
     except ImportError:
         openvino_version = None
         print("openvino is not installed: leaving out its configurations", file=sys.stderr)
+    available = set(ort.get_available_providers())
+    gpu_providers = [p for p, name in GPU_PROVIDERS.items() if name in available]
+    if not gpu_providers:
+        print("no GPU provider in this onnxruntime: leaving out the GPU rows", file=sys.stderr)
     peak = cpu_peak_gflops()
     rows = []
     for size in args.sizes.split(","):
         w, h = (int(v) for v in size.split("x"))
         row = bench(
-            net, not args.no_compile, openvino_version is not None, args.model, w, h,
-            args.repeats, peak,
+            net, not args.no_compile, openvino_version is not None, gpu_providers,
+            args.model, w, h, args.repeats, peak,
         )  # fmt: skip
         rows.append(row)
         print(json.dumps(row, indent=2), flush=True)
@@ -182,6 +194,7 @@ def main() -> None:
         "onnxruntime": ort.__version__,
         "torch": torch.__version__,
         "openvino": openvino_version,
+        "onnxruntime_providers": sorted(available),
         "repeats": args.repeats,
         "rows": rows,
     }
