@@ -180,8 +180,8 @@ class DenoiserConfig(_Model):
     )
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
-        description="bf16 (engine openvino, on CPUs with AMX or AVX-512 BF16) is about twice "
-        "as fast as fp32 and moves depth by a few millimetres.",
+        description="bf16 (engine openvino, on CPUs with AMX or AVX-512 BF16; the output "
+        "layer stays fp32) is about twice as fast as fp32 and moves depth by a few millimetres.",
     )
     providers: list[str] = Field(
         default_factory=lambda: ["cpu"],

@@ -109,8 +109,10 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, servi
     d = statuses[-1]["denoiser"]
     assert d["enabled"] is True and d["frames_done"] > 0 and d["model"].startswith("tiny@")
     if "openvino" in engine:
-        assert d["providers"][0].startswith("OpenVINO CPU")
-        assert d["model"].endswith("+bf16") == (d["providers"] == ["OpenVINO CPU (bf16)"])
+        # fp32 only where the CPU has no bf16 arithmetic
+        (label,) = d["providers"]
+        assert label in ("OpenVINO CPU (bf16, output layer fp32)", "OpenVINO CPU (fp32)")
+        assert d["model"].endswith("+bf16") == ("bf16" in label)
     else:
         assert d["providers"] == ["CPUExecutionProvider"]
     err = d["error_vs_truth"]

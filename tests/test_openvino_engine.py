@@ -85,7 +85,8 @@ def test_concurrent_callers_each_get_their_own_answer(fp32):
 @pytest.mark.skipif(not HAS_BF16, reason="this CPU has no bf16 arithmetic")
 def test_bf16_is_close_to_fp32_and_says_what_it_is(reference):
     bf16 = Denoiser(DEFAULT_MODEL, engine="openvino", precision="bf16", threads=2)
-    assert bf16.precision == "bf16" and bf16.providers == ["OpenVINO CPU (bf16)"]
+    assert bf16.precision == "bf16"
+    assert bf16.providers == ["OpenVINO CPU (bf16, output layer fp32)"]
     assert bf16.model_id == reference.model_id + "+bf16"
     depth_mm = (real_frame_m() * 1000).astype(np.uint16)
     ref, out = reference.denoise(depth_mm, 0.001), bf16.denoise(depth_mm, 0.001)
@@ -94,6 +95,22 @@ def test_bf16_is_close_to_fp32_and_says_what_it_is(reference):
     deviation = np.abs(out.astype(np.int32) - ref)[valid]
     # bf16 keeps 8 bits of mantissa: millimetres, not centimetres, and not nothing
     assert 0 < deviation.mean() < 10
+
+    # the output layer in fp32 is what keeps it that close: all of it in bf16 strays further
+    engine = bf16._engine
+    model = engine.model.clone()
+    model.reshape({"depth": [1, 1, 360, 640], "mask": [1, 1, 360, 640]})
+    whole = engine._compile(model, "bf16").create_infer_request()
+    metres = real_frame_m()[None, None]
+    mask = (metres > 0).astype(np.float32)
+    clipped = np.clip(metres, *bf16.card.depth_clip_m) * mask
+    split_out = engine.run(clipped, mask)
+    whole_out = whole.infer({"depth": clipped, "mask": mask})[0]
+    exact = reference._engine.run(clipped, mask)
+    on = mask > 0
+    split_dev = np.abs(split_out - exact)[on].mean()
+    whole_dev = np.abs(whole_out - exact)[on].mean()
+    assert split_dev < 0.85 * whole_dev, (split_dev, whole_dev)
 
 
 def test_bf16_without_the_openvino_engine_is_refused():
@@ -153,4 +170,4 @@ def test_many_shapes_keep_a_bounded_number_compiled(fp32, reference):
     for k in range(kept + 3):
         depth = sparse_depth((16, 16 + 8 * k), seed=k)
         assert np.abs(fp32.denoise_metres(depth) - reference.denoise_metres(depth)).max() < 1e-4
-    assert len(fp32._engine._compiled) == kept
+    assert len(fp32._engine._programs) == kept

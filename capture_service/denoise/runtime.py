@@ -14,11 +14,10 @@ import logging
 import os
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -26,6 +25,9 @@ import onnxruntime as ort
 
 from capture_service.errors import UserError
 from capture_service.frames import check_z16
+
+if TYPE_CHECKING:
+    from capture_service.denoise.openvino_engine import OpenVinoEngine
 
 log = logging.getLogger(__name__)
 
@@ -128,82 +130,6 @@ class _OnnxRuntimeEngine:
         return np.asarray(out, dtype=np.float32)
 
 
-class _OpenVinoEngine:
-    """The same ONNX model run by the OpenVINO runtime on the CPU.
-
-    Faster than onnxruntime on x86 CPUs, and the only engine here with bf16 convolutions
-    (AMX, AVX-512 BF16). A model is compiled once per input shape (a quarter of a second),
-    because fixed shapes run markedly faster than dynamic ones (at 640x360 on two cores: 156
-    against 224 ms in fp32, 73 against 162 in bf16); the last `SHAPES_KEPT` shapes stay
-    compiled. Each calling thread has its own infer request, and `streams` requests run at once.
-    """
-
-    SHAPES_KEPT = 8
-
-    def __init__(self, path: Path, precision: str, threads: int | None, streams: int) -> None:
-        # the runtime sends nothing, but its package ships a telemetry client: keep it off
-        os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
-        try:
-            import openvino
-        except ImportError:
-            raise ModelError(
-                "engine openvino needs the openvino package: "
-                "pip install 'capture-service[openvino]' (or choose engine onnxruntime)"
-            ) from None
-        self._ov = openvino
-        self.core = openvino.Core()
-        try:
-            self.model = self.core.read_model(str(path))
-        except Exception as exc:  # OpenVINO raises RuntimeError subclasses of its own
-            raise ModelError(f"{path}: OpenVINO cannot read the model ({exc})") from None
-        self.input_names = {i.get_any_name() for i in self.model.inputs}
-        self.config: dict[str, Any] = {
-            "INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
-            "PERFORMANCE_HINT": "LATENCY",
-            "NUM_STREAMS": streams,
-        }
-        if threads:
-            self.config["INFERENCE_NUM_THREADS"] = threads * streams
-        self._compiled: OrderedDict[tuple[int, ...], Any] = OrderedDict()
-        self._lock = threading.Lock()
-        self._local = threading.local()
-        self.precision = precision
-        self.providers = [f"OpenVINO CPU ({precision})"]
-
-    def _compiled_for(self, shape: tuple[int, ...]) -> Any:
-        with self._lock:
-            compiled = self._compiled.get(shape)
-            if compiled is not None:
-                self._compiled.move_to_end(shape)
-            else:
-                model = self.model.clone()
-                model.reshape({"depth": list(shape), "mask": list(shape)})
-                compiled = self.core.compile_model(model, "CPU", self.config)
-                runs_bf16 = compiled.get_property("INFERENCE_PRECISION_HINT") == self._ov.Type.bf16
-                if self.precision == "bf16" and not runs_bf16:
-                    log.warning("this CPU has no bf16 arithmetic: OpenVINO runs the model in fp32")
-                self.precision = "bf16" if runs_bf16 else "fp32"
-                self.providers = [f"OpenVINO CPU ({self.precision})"]
-                self._compiled[shape] = compiled
-                while len(self._compiled) > self.SHAPES_KEPT:
-                    self._compiled.popitem(last=False)
-            return compiled
-
-    def run(self, depth: npt.NDArray[np.float32], mask: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:  # fmt: skip
-        requests: OrderedDict[tuple[int, ...], Any] = self._local.__dict__.setdefault(
-            "requests", OrderedDict()
-        )
-        request = requests.get(depth.shape)
-        if request is not None:
-            requests.move_to_end(depth.shape)
-        else:
-            request = requests[depth.shape] = self._compiled_for(depth.shape).create_infer_request()
-            while len(requests) > self.SHAPES_KEPT:
-                requests.popitem(last=False)
-        out = request.infer({"depth": depth, "mask": mask})[0]
-        return np.array(out, dtype=np.float32)  # a copy: the request reuses its output buffer
-
-
 def _lowered(nice: int | None, build: Callable[[], T]) -> T:
     """`build()`, run in a thread of lowered priority when `nice` is given: the thread pools an
     engine starts inherit it, so inference does not compete with capture on a small host."""
@@ -262,10 +188,12 @@ class Denoiser:
             )
         self.engine_name = engine
 
-        def load() -> _OnnxRuntimeEngine | _OpenVinoEngine:
-            built: _OnnxRuntimeEngine | _OpenVinoEngine
+        def load() -> _OnnxRuntimeEngine | OpenVinoEngine:
+            built: _OnnxRuntimeEngine | OpenVinoEngine
             if engine == "openvino":
-                built = _OpenVinoEngine(path, precision, threads, streams)
+                from capture_service.denoise.openvino_engine import OpenVinoEngine
+
+                built = OpenVinoEngine(path, precision, threads, streams)
             else:
                 built = _OnnxRuntimeEngine(path, providers or ["cpu"], threads)
             if built.input_names != {"depth", "mask"}:

@@ -1,0 +1,196 @@
+"""The denoiser's OpenVINO engine: the same ONNX model run by the OpenVINO runtime on the CPU.
+
+Faster than onnxruntime on x86 CPUs, and the only engine here with bf16 convolutions (AMX,
+AVX-512 BF16). A model is compiled once per input shape (a quarter of a second), because
+fixed shapes run markedly faster than dynamic ones (at 640x360 on two cores: 156 against
+224 ms in fp32, 73 against 162 in bf16); the last `SHAPES_KEPT` shapes stay compiled. Each
+calling thread has its own infer requests, and `streams` calls run at once.
+
+In bf16 the network's output layer runs apart, in fp32. The network outputs depth itself, and
+bf16's 8-bit mantissa in that last convolution alone costs about 1.5 mm of held-out MAE
+(18.1 against 15.6 mm in fp32; 16.6 with the output layer in fp32), for 2–5 ms. OpenVINO
+has no per-layer precision that its Python API can set, so the model is cut in two: a bf16
+head up to the output layer's inputs and an fp32 tail, chained through shared tensors.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import os
+import threading
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from capture_service.denoise.runtime import ModelError
+
+log = logging.getLogger(__name__)
+
+
+def _import_openvino() -> Any:
+    # the runtime sends nothing, but its package ships a telemetry client: keep it off
+    os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
+    try:
+        import openvino
+        import openvino.opset13
+        import openvino.passes
+    except ImportError:
+        raise ModelError(
+            "engine openvino needs the openvino package: "
+            "pip install 'capture-service[openvino]' (or choose engine onnxruntime)"
+        ) from None
+    return openvino
+
+
+def _output_layer_inputs(model: Any) -> list[Any] | None:
+    """The two tensors the network's output layer reads: its features and its validity mask.
+
+    Walking back from the output, the first convolutions met are the output layer's: the
+    feature convolution (more than one input channel) and the mask's coverage count (one).
+    None when the graph is not shaped like that.
+    """
+    convs: list[Any] = []
+    seen: set[str] = set()
+    frontier = [r.input(0).get_source_output().get_node() for r in model.get_results()]
+    while frontier:
+        node = frontier.pop()
+        name = node.get_friendly_name()
+        if name in seen:
+            continue
+        seen.add(name)
+        if node.get_type_name() == "Convolution":
+            convs.append(node)
+            continue
+        frontier.extend(i.get_source_output().get_node() for i in node.inputs())
+    if len(convs) != 2:
+        return None
+
+    def in_channels(conv: Any) -> int:
+        shape = conv.input(1).get_partial_shape()
+        return shape[1].get_length() if shape[1].is_static else -1
+
+    convs.sort(key=in_channels)
+    mask_conv, feature_conv = convs
+    if in_channels(mask_conv) != 1 or in_channels(feature_conv) <= 1:
+        return None
+    return [feature_conv.input(0).get_source_output(), mask_conv.input(0).get_source_output()]
+
+
+class _Program:
+    """What runs one input shape: one compiled model, or a bf16 head and an fp32 tail."""
+
+    def __init__(self, parts: list[Any], precision: str, label: str) -> None:
+        self.parts = parts
+        self.precision = precision
+        self.label = label
+
+    def requests(self) -> list[Any]:
+        """A fresh chain of infer requests, each part reading its predecessor's outputs."""
+        chain = [part.create_infer_request() for part in self.parts]
+        for before, after in itertools.pairwise(chain):
+            for k in range(len(after.model_inputs)):
+                after.set_input_tensor(k, before.get_output_tensor(k))
+        return chain
+
+
+class OpenVinoEngine:
+    SHAPES_KEPT = 8
+
+    def __init__(self, path: Path, precision: str, threads: int | None, streams: int) -> None:
+        self._ov = _import_openvino()
+        self.core = self._ov.Core()
+        try:
+            self.model = self.core.read_model(str(path))
+        except Exception as exc:  # OpenVINO raises RuntimeError subclasses of its own
+            raise ModelError(f"{path}: OpenVINO cannot read the model ({exc})") from None
+        self.input_names = {i.get_any_name() for i in self.model.inputs}
+        self.config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": streams}
+        if threads:
+            self.config["INFERENCE_NUM_THREADS"] = threads * streams
+        self.wanted = precision
+        self._programs: OrderedDict[tuple[int, ...], _Program] = OrderedDict()
+        self._lock = threading.Lock()
+        self._local = threading.local()
+        self.precision = precision
+        self.providers = [f"OpenVINO CPU ({precision})"]
+
+    def _compile(self, model: Any, precision: str) -> Any:
+        hint = "bf16" if precision == "bf16" else "f32"
+        return self.core.compile_model(
+            model, "CPU", {**self.config, "INFERENCE_PRECISION_HINT": hint}
+        )
+
+    def _split(self, model: Any) -> tuple[Any, Any] | None:
+        """`model` cut before its output layer: (head, tail), or None where it cannot be."""
+        ov = self._ov
+        head_src, tail_src = model.clone(), model.clone()
+        head_cut, tail_cut = _output_layer_inputs(head_src), _output_layer_inputs(tail_src)
+        if head_cut is None or tail_cut is None:
+            return None
+        try:
+            head = ov.Model(head_cut, head_src.get_parameters(), "head")
+            params = []
+            for k, tensor in enumerate(tail_cut):
+                param = ov.opset13.parameter(
+                    tensor.get_partial_shape(), tensor.get_element_type(), name=f"cut{k}"
+                )
+                tensor.replace(param.output(0))
+                params.append(param)
+            tail = ov.Model([r.output(0) for r in tail_src.get_results()], params, "tail")
+        except RuntimeError:  # the tail still reaches an input of the whole model
+            return None
+        return head, tail
+
+    def _program_for(self, shape: tuple[int, ...]) -> _Program:
+        with self._lock:
+            program = self._programs.get(shape)
+            if program is not None:
+                self._programs.move_to_end(shape)
+                return program
+            model = self.model.clone()
+            model.reshape({"depth": list(shape), "mask": list(shape)})
+            manager = self._ov.passes.Manager()
+            manager.register_pass(self._ov.passes.ConstantFolding())  # the shape arithmetic
+            manager.run_passes(model)
+            program = self._build(model)
+            if program.precision != self.precision:
+                self.precision = program.precision
+            self.providers = [f"OpenVINO CPU ({program.label})"]
+            self._programs[shape] = program
+            while len(self._programs) > self.SHAPES_KEPT:
+                self._programs.popitem(last=False)
+            return program
+
+    def _build(self, model: Any) -> _Program:
+        if self.wanted != "bf16":
+            return _Program([self._compile(model, "fp32")], "fp32", "fp32")
+        split = self._split(model)
+        head = self._compile(split[0] if split else model, "bf16")
+        if head.get_property("INFERENCE_PRECISION_HINT") != self._ov.Type.bf16:
+            log.warning("this CPU has no bf16 arithmetic: OpenVINO runs the model in fp32")
+            return _Program([self._compile(model, "fp32")], "fp32", "fp32")
+        if split is None:
+            log.warning("the output layer cannot be cut out of this model: all of it runs in bf16")
+            return _Program([head], "bf16", "bf16")
+        return _Program([head, self._compile(split[1], "fp32")], "bf16", "bf16, output layer fp32")
+
+    def run(self, depth: npt.NDArray[np.float32], mask: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:  # fmt: skip
+        chains: OrderedDict[tuple[int, ...], list[Any]] = self._local.__dict__.setdefault(
+            "chains", OrderedDict()
+        )
+        chain = chains.get(depth.shape)
+        if chain is not None:
+            chains.move_to_end(depth.shape)
+        else:
+            chain = chains[depth.shape] = self._program_for(depth.shape).requests()
+            while len(chains) > self.SHAPES_KEPT:
+                chains.popitem(last=False)
+        chain[0].infer({"depth": depth, "mask": mask})
+        for request in chain[1:]:
+            request.infer()
+        # a copy: the request reuses its output buffer
+        return np.array(chain[-1].get_output_tensor(0).data, dtype=np.float32)
