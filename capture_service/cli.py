@@ -168,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     denoise.add_argument(
         "--providers", default="cpu", help="onnxruntime providers, e.g. tensorrt,cuda,cpu (cpu)"
     )
-    denoise.add_argument("--threads", type=int, metavar="N", help="inference threads")
+    denoise.add_argument("--threads", type=int, metavar="N", help="inference threads (all cores)")
     denoise.add_argument("--rig", default="*", help="rig name (all rigs)")
     denoise.add_argument("--prefix", default="capture")
     denoise.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")

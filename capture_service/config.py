@@ -181,14 +181,17 @@ class DenoiserConfig(_Model):
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
         description="bf16 (engine openvino, on CPUs with AMX or AVX-512 BF16; the output "
-        "layer stays fp32) is about twice as fast as fp32 and moves depth by a few millimetres.",
+        "layer stays fp32) is about twice as fast as fp32 and moves depth by about 4 mm on "
+        "average. On other CPUs it runs fp32, with a warning.",
     )
     providers: list[str] = Field(
         default_factory=lambda: ["cpu"],
         description="onnxruntime execution providers in order of preference: tensorrt, cuda, "
         "openvino, cpu.",
     )
-    threads: int | None = Field(None, ge=1, description="Inference threads per worker (1).")
+    threads: int | None = Field(
+        None, ge=1, description="Inference threads per worker (1 when not given)."
+    )
     workers: int = Field(1, ge=1, le=16, description="Parallel denoise workers.")
 
     @model_validator(mode="after")

@@ -122,13 +122,17 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, servi
 
 
 @pytest.mark.slow
-def test_stand_alone_worker_denoises_a_running_service(tiny_model, service_process):
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+def test_stand_alone_worker_denoises_a_running_service(tiny_model, service_process, engine):
     from conftest import wait_until
+
+    if engine == "openvino":
+        pytest.importorskip("openvino")
 
     service_port, worker_port = free_port(), free_port()
     service = service_process("run", "--duration", "40", "--listen", endpoint(service_port))
     worker = service_process(
-        "denoise", "--model", str(tiny_model), "--engine", "openvino",
+        "denoise", "--model", str(tiny_model), "--engine", engine,
         "--connect", endpoint(service_port),
         "--listen", endpoint(worker_port), "--duration", "40",
     )  # fmt: skip
@@ -158,6 +162,8 @@ def test_stand_alone_worker_denoises_a_running_service(tiny_model, service_proce
     worker.stop()
     service.stop()
     assert worker.proc.returncode == 0 and "denoise worker stopped" in worker.output
+    ran_on = "on OpenVINO CPU (fp32)" if engine == "openvino" else "on CPUExecutionProvider"
+    assert ran_on in worker.output
     matched = [m for m in den_meta if (m["camera"], m["frame"]) in raw_meta]
     assert matched
     assert all(den_zero_matches)  # zero exactly where the raw frame is zero

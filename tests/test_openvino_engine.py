@@ -15,6 +15,11 @@ openvino = pytest.importorskip("openvino")
 
 from capture_service.cli import DEFAULT_MODEL, main  # noqa: E402
 from capture_service.config import DenoiserConfig  # noqa: E402
+from capture_service.denoise.openvino_engine import (  # noqa: E402
+    OpenVinoEngine,
+    _output_layer_inputs,
+    _Program,
+)
 from capture_service.denoise.runtime import Denoiser, ModelError  # noqa: E402
 
 REAL_FRAME = SHARED_DATA / "d415_real" / "0_M11_depth_0.png"
@@ -98,9 +103,7 @@ def test_bf16_is_close_to_fp32_and_says_what_it_is(reference):
 
     # the output layer in fp32 is what keeps it that close: all of it in bf16 strays further
     engine = bf16._engine
-    model = engine.model.clone()
-    model.reshape({"depth": [1, 1, 360, 640], "mask": [1, 1, 360, 640]})
-    whole = engine._compile(model, "bf16").create_infer_request()
+    whole = engine._compile(engine.fixed((1, 1, 360, 640)), "bf16").create_infer_request()
     metres = real_frame_m()[None, None]
     mask = (metres > 0).astype(np.float32)
     clipped = np.clip(metres, *bf16.card.depth_clip_m) * mask
@@ -110,7 +113,52 @@ def test_bf16_is_close_to_fp32_and_says_what_it_is(reference):
     on = mask > 0
     split_dev = np.abs(split_out - exact)[on].mean()
     whole_dev = np.abs(whole_out - exact)[on].mean()
-    assert split_dev < 0.85 * whole_dev, (split_dev, whole_dev)
+    # 3.6 against 5.0 mm on this frame with AMX (0.73); other bf16 kernels round differently
+    assert split_dev < 0.9 * whole_dev, (split_dev, whole_dev)
+
+
+def test_the_cut_model_chained_computes_what_the_whole_one_does():
+    # in fp32 on any CPU: the cut, the chaining of head into tail, and their order
+    engine = OpenVinoEngine(DEFAULT_MODEL, "fp32", threads=2, streams=1)
+    model = engine.fixed((1, 1, 96, 160))
+    split = engine._split(model)
+    assert split is not None
+    head, tail = split
+    assert [p.get_partial_shape()[1].get_length() for p in tail.get_parameters()] == [8, 1]
+    chain = _Program([engine._compile(head, "fp32"), engine._compile(tail, "fp32")], "").requests()
+    whole = engine._compile(model, "fp32").create_infer_request()
+    for seed in (0, 1):  # twice: the chain's shared tensors must carry the new frame through
+        depth = sparse_depth((1, 1, 96, 160), seed)
+        feeds = {"depth": depth, "mask": (depth > 0).astype(np.float32)}
+        chain[0].infer(feeds)
+        chain[1].infer()
+        expected = whole.infer(feeds)[0]
+        assert np.abs(chain[1].get_output_tensor(0).data - expected).max() < 1e-6
+
+
+def test_a_model_without_the_networks_output_layer_runs_whole(tmp_path, caplog):
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    shape = ["N", 1, "H", "W"]
+    graph = helper.make_graph(
+        [helper.make_node("Mul", ["depth", "mask"], ["denoised"])],
+        "identity",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, shape) for n in ("depth", "mask")],
+        [helper.make_tensor_value_info("denoised", TensorProto.FLOAT, shape)],
+    )
+    path = tmp_path / "identity.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+    engine = OpenVinoEngine(path, "bf16", threads=1, streams=1)
+    assert _output_layer_inputs(engine.model) is None
+    depth = sparse_depth((1, 1, 32, 48))
+    mask = (depth > 0).astype(np.float32)
+    with caplog.at_level("WARNING"):
+        out = engine.run(depth, mask)
+    assert np.allclose(out, depth, rtol=1e-2)  # bf16 keeps about 3 significant digits
+    if HAS_BF16:
+        assert engine.providers == ["OpenVINO CPU (bf16)"]
+        assert "cannot be cut out" in caplog.text
 
 
 def test_bf16_without_the_openvino_engine_is_refused():
@@ -156,13 +204,18 @@ assert nice_by_thread()[me] == before[me]  # the caller's own priority is untouc
     assert result.returncode == 0, result.stderr[-2000:]
 
 
-def test_evaluate_runs_the_chosen_engine(capsys):
-    args = ["evaluate", str(DEFAULT_MODEL), "--frames", "1", "--engine", "openvino"]
+def test_evaluate_runs_the_chosen_engine(capsys, tmp_path):
+    model = tmp_path / DEFAULT_MODEL.name  # a copy: --update-card must not touch the shipped card
+    model.write_bytes(DEFAULT_MODEL.read_bytes())
+    card = DEFAULT_MODEL.with_suffix(".json").read_text()
+    model.with_suffix(".json").write_text(card)
+    args = ["evaluate", str(model), "--frames", "1", "--engine", "openvino"]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert '"OpenVINO CPU (fp32)"' in out
     assert main([*args, "--precision", "bf16", "--update-card"]) == 2
     assert "--update-card records the model's own (fp32) errors" in capsys.readouterr().err
+    assert model.with_suffix(".json").read_text() == card
 
 
 def test_many_shapes_keep_a_bounded_number_compiled(fp32, reference):

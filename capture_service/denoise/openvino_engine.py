@@ -54,14 +54,13 @@ def _output_layer_inputs(model: Any) -> list[Any] | None:
     None when the graph is not shaped like that.
     """
     convs: list[Any] = []
-    seen: set[str] = set()
+    seen: set[int] = set()
     frontier = [r.input(0).get_source_output().get_node() for r in model.get_results()]
     while frontier:
         node = frontier.pop()
-        name = node.get_friendly_name()
-        if name in seen:
+        if node.get_instance_id() in seen:
             continue
-        seen.add(name)
+        seen.add(node.get_instance_id())
         if node.get_type_name() == "Convolution":
             convs.append(node)
             continue
@@ -83,9 +82,8 @@ def _output_layer_inputs(model: Any) -> list[Any] | None:
 class _Program:
     """What runs one input shape: one compiled model, or a bf16 head and an fp32 tail."""
 
-    def __init__(self, parts: list[Any], precision: str, label: str) -> None:
+    def __init__(self, parts: list[Any], label: str) -> None:
         self.parts = parts
-        self.precision = precision
         self.label = label
 
     def requests(self) -> list[Any]:
@@ -111,12 +109,16 @@ class OpenVinoEngine:
         self.config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": streams}
         if threads:
             self.config["INFERENCE_NUM_THREADS"] = threads * streams
-        self.wanted = precision
+        if precision == "bf16" and "BF16" not in self.core.get_property(
+            "CPU", "OPTIMIZATION_CAPABILITIES"
+        ):
+            log.warning("this CPU has no bf16 arithmetic: OpenVINO runs the model in fp32")
+            precision = "fp32"
+        self.precision = precision
+        self.providers = [f"OpenVINO CPU ({precision})"]  # the bf16 label is settled by _build
         self._programs: OrderedDict[tuple[int, ...], _Program] = OrderedDict()
         self._lock = threading.Lock()
         self._local = threading.local()
-        self.precision = precision
-        self.providers = [f"OpenVINO CPU ({precision})"]
 
     def _compile(self, model: Any, precision: str) -> Any:
         hint = "bf16" if precision == "bf16" else "f32"
@@ -145,20 +147,23 @@ class OpenVinoEngine:
             return None
         return head, tail
 
+    def fixed(self, shape: tuple[int, ...]) -> Any:
+        """A copy of the model for inputs of this one shape, its shape arithmetic folded away
+        (so that the crop at the end no longer reaches back to the depth input)."""
+        model = self.model.clone()
+        model.reshape({"depth": list(shape), "mask": list(shape)})
+        manager = self._ov.passes.Manager()
+        manager.register_pass(self._ov.passes.ConstantFolding())
+        manager.run_passes(model)
+        return model
+
     def _program_for(self, shape: tuple[int, ...]) -> _Program:
         with self._lock:
             program = self._programs.get(shape)
             if program is not None:
                 self._programs.move_to_end(shape)
                 return program
-            model = self.model.clone()
-            model.reshape({"depth": list(shape), "mask": list(shape)})
-            manager = self._ov.passes.Manager()
-            manager.register_pass(self._ov.passes.ConstantFolding())  # the shape arithmetic
-            manager.run_passes(model)
-            program = self._build(model)
-            if program.precision != self.precision:
-                self.precision = program.precision
+            program = self._build(self.fixed(shape))
             self.providers = [f"OpenVINO CPU ({program.label})"]
             self._programs[shape] = program
             while len(self._programs) > self.SHAPES_KEPT:
@@ -166,17 +171,16 @@ class OpenVinoEngine:
             return program
 
     def _build(self, model: Any) -> _Program:
-        if self.wanted != "bf16":
-            return _Program([self._compile(model, "fp32")], "fp32", "fp32")
+        if self.precision != "bf16":
+            return _Program([self._compile(model, "fp32")], "fp32")
         split = self._split(model)
-        head = self._compile(split[0] if split else model, "bf16")
-        if head.get_property("INFERENCE_PRECISION_HINT") != self._ov.Type.bf16:
-            log.warning("this CPU has no bf16 arithmetic: OpenVINO runs the model in fp32")
-            return _Program([self._compile(model, "fp32")], "fp32", "fp32")
         if split is None:
             log.warning("the output layer cannot be cut out of this model: all of it runs in bf16")
-            return _Program([head], "bf16", "bf16")
-        return _Program([head, self._compile(split[1], "fp32")], "bf16", "bf16, output layer fp32")
+            return _Program([self._compile(model, "bf16")], "bf16")
+        head, tail = split
+        return _Program(
+            [self._compile(head, "bf16"), self._compile(tail, "fp32")], "bf16, output layer fp32"
+        )
 
     def run(self, depth: npt.NDArray[np.float32], mask: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:  # fmt: skip
         chains: OrderedDict[tuple[int, ...], list[Any]] = self._local.__dict__.setdefault(
@@ -189,8 +193,9 @@ class OpenVinoEngine:
             chain = chains[depth.shape] = self._program_for(depth.shape).requests()
             while len(chains) > self.SHAPES_KEPT:
                 chains.popitem(last=False)
-        chain[0].infer({"depth": depth, "mask": mask})
+        # shared: no copies in or out of the requests but the last one below
+        chain[0].infer({"depth": depth, "mask": mask}, share_inputs=True, share_outputs=True)
         for request in chain[1:]:
-            request.infer()
+            request.infer(share_outputs=True)
         # a copy: the request reuses its output buffer
         return np.array(chain[-1].get_output_tensor(0).data, dtype=np.float32)
