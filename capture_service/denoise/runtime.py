@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -25,6 +24,7 @@ import onnxruntime as ort
 
 from capture_service.errors import UserError
 from capture_service.frames import check_z16
+from capture_service.priority import lower_this_thread
 
 if TYPE_CHECKING:
     from capture_service.denoise.openvino_engine import OpenVinoEngine
@@ -139,10 +139,7 @@ def _lowered(nice: int | None, build: Callable[[], T]) -> T:
     error: list[BaseException] = []
 
     def target() -> None:
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
-        except (AttributeError, OSError):  # not on Linux, or not allowed
-            log.debug("could not lower the engine threads' priority", exc_info=True)
+        lower_this_thread(nice, "the engine's threads")
         try:
             result.append(build())
         except BaseException as exc:
@@ -186,7 +183,6 @@ class Denoiser:
                 f"{path}: sha256 {actual[:12]}… does not match its model card ({self.card.sha256[:12]}…);"
                 " the file is truncated or not the model the card describes: export it again"
             )
-        self.engine_name = engine
 
         def load() -> _OnnxRuntimeEngine | OpenVinoEngine:
             built: _OnnxRuntimeEngine | OpenVinoEngine

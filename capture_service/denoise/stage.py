@@ -8,7 +8,6 @@ the denoiser does.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from collections import deque
@@ -20,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from capture_service.frames import Frame, FrameSet
+from capture_service.priority import lower_this_thread
 
 log = logging.getLogger(__name__)
 
@@ -111,10 +111,7 @@ class DenoiseStage:
     def _run(self) -> None:
         # Capture comes first: the worker runs niced, so on a small host the readers and
         # publishers keep their rate and denoising takes what CPU is left.
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORKER_NICE)
-        except (AttributeError, OSError):  # not on Linux, or not allowed
-            log.debug("could not lower the denoise worker's priority", exc_info=True)
+        lower_this_thread(WORKER_NICE, "the denoise worker")
         while True:
             with self._cond:
                 while self._newest is None and not self._stop:

@@ -9,7 +9,6 @@ is counted in `errors` and logged, and the thread carries on.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 import uuid
@@ -23,6 +22,7 @@ import numpy.typing as npt
 
 from capture_service.config import ViewerConfig
 from capture_service.frames import Frame, FrameSet
+from capture_service.priority import lower_this_thread
 from capture_service.viewer import paths
 from capture_service.viewer.blueprint import rig_blueprint
 from capture_service.viewer.sink import OpenedSink, SinkSpec, disable_analytics, open_sink
@@ -264,10 +264,7 @@ class RigLogger:
     # --- the logging thread ----------------------------------------------------------------
 
     def _run(self) -> None:
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOGGER_NICE)
-        except (AttributeError, OSError):
-            log.debug("could not lower the logging thread's priority", exc_info=True)
+        lower_this_thread(LOGGER_NICE, "the logging thread")
         while True:
             with self._cond:
                 while (
