@@ -16,7 +16,6 @@ import json
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -29,6 +28,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from common import free_port, write_report  # noqa: E402
 
 from capture_service.client import CaptureClient, ImageMessage  # noqa: E402
 
@@ -67,15 +68,6 @@ CASES = {
         " threads: 2}"
     ),
 }
-
-
-def free_port() -> int:
-    while True:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port != 7447:
-            return port
 
 
 def pct(values: list[float], q: float) -> float | None:
@@ -173,10 +165,7 @@ def main() -> None:
         "rig": "mock, 4 cameras, 640x360 @ 30 fps",
         "cases": results,
     }
-    text = json.dumps(report, indent=2)
-    if args.out:
-        args.out.write_text(text + "\n")
-    print(text)
+    write_report(report, args.out)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ Only the reading thread's CPU time is counted (`time.thread_time`), median over 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -24,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+from common import write_report  # noqa: E402
 from realsense_fakes import FakeD415, FakeDirectory  # noqa: E402
 
 from capture_service.config import CameraConfig, ServiceConfig  # noqa: E402
@@ -72,10 +72,7 @@ def main() -> None:
         "frames": args.frames,
         "results": {f"{w}x{h}": measure(w, h, args.frames) for w, h in ((640, 360), (1280, 720))},
     }
-    text = json.dumps(report, indent=2)
-    if args.out:
-        args.out.write_text(text + "\n")
-    print(text)
+    write_report(report, args.out)
 
 
 if __name__ == "__main__":

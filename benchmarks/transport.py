@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import socket
 import struct
 import subprocess
 import sys
@@ -27,6 +26,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import free_port
+
 from capture_service.client import CaptureClient, ImageMessage
 from capture_service.config import ZenohConfig
 from capture_service.frames import CameraInfo, Frame, Intrinsics
@@ -36,12 +37,6 @@ from capture_service.transport.session import build_config, open_session
 
 CAMERAS = ["cam0", "cam1", "cam2", "cam3"]
 FPS = 30
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # --- publisher (child process) ----------------------------------------------------------------

@@ -14,10 +14,8 @@ seconds only, after one second of warm-up.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import socket
 import sys
 import tempfile
 import time
@@ -28,16 +26,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 os.environ.setdefault("CI", "1")  # no Rerun analytics (docs/viewer.md)
 
+from common import free_port, write_report
+
 from capture_service.config import default_mock_config
 from capture_service.service import CaptureService
 from capture_service.viewer.sink import SinkSpec
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    return port if port != 7447 else free_port()
 
 
 def pct(values: list[float], q: float) -> float | None:
@@ -122,10 +115,7 @@ def main() -> None:
         "seconds_per_run": args.seconds,
         "runs": runs,
     }
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    write_report(report, args.out)
 
 
 if __name__ == "__main__":
