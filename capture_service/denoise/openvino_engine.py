@@ -20,8 +20,9 @@ import logging
 import os
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -29,6 +30,9 @@ import numpy.typing as npt
 from capture_service.denoise.runtime import ModelError
 
 log = logging.getLogger(__name__)
+
+K = TypeVar("K")
+V = TypeVar("V")
 
 
 def _import_openvino() -> Any:
@@ -77,6 +81,18 @@ def _output_layer_inputs(model: Any) -> list[Any] | None:
     if in_channels(mask_conv) != 1 or in_channels(feature_conv) <= 1:
         return None
     return [feature_conv.input(0).get_source_output(), mask_conv.input(0).get_source_output()]
+
+
+def _recent(cache: OrderedDict[K, V], key: K, make: Callable[[], V], keep: int) -> V:
+    """`cache[key]`, made on first use; only the `keep` most recently used stay."""
+    value = cache.get(key)
+    if value is not None:
+        cache.move_to_end(key)
+        return value
+    value = cache[key] = make()
+    while len(cache) > keep:
+        cache.popitem(last=False)
+    return value
 
 
 class _Program:
@@ -158,17 +174,13 @@ class OpenVinoEngine:
         return model
 
     def _program_for(self, shape: tuple[int, ...]) -> _Program:
-        with self._lock:
-            program = self._programs.get(shape)
-            if program is not None:
-                self._programs.move_to_end(shape)
-                return program
+        def build() -> _Program:
             program = self._build(self.fixed(shape))
             self.providers = [f"OpenVINO CPU ({program.label})"]
-            self._programs[shape] = program
-            while len(self._programs) > self.SHAPES_KEPT:
-                self._programs.popitem(last=False)
             return program
+
+        with self._lock:
+            return _recent(self._programs, shape, build, self.SHAPES_KEPT)
 
     def _build(self, model: Any) -> _Program:
         if self.precision != "bf16":
@@ -186,13 +198,10 @@ class OpenVinoEngine:
         chains: OrderedDict[tuple[int, ...], list[Any]] = self._local.__dict__.setdefault(
             "chains", OrderedDict()
         )
-        chain = chains.get(depth.shape)
-        if chain is not None:
-            chains.move_to_end(depth.shape)
-        else:
-            chain = chains[depth.shape] = self._program_for(depth.shape).requests()
-            while len(chains) > self.SHAPES_KEPT:
-                chains.popitem(last=False)
+        shape = depth.shape
+        chain = _recent(
+            chains, shape, lambda: self._program_for(shape).requests(), self.SHAPES_KEPT
+        )
         # shared: no copies in or out of the requests but the last one below
         chain[0].infer({"depth": depth, "mask": mask}, share_inputs=True, share_outputs=True)
         for request in chain[1:]:
