@@ -30,10 +30,16 @@ POOL_SIZE = 1 << 23  # noise samples drawn once; 8 MiB, about 18 frames of 1280x
 
 @dataclass(frozen=True)
 class Preset:
+    """The sensor model's parameters: a D415 preset, or a randomised one for training data."""
+
     subpixel: float  # RMS disparity error, pixels
     contrast_threshold: float  # minimum local IR standard deviation (8-bit units) for a match
     edge_invalid: float  # share of depth-edge pixels that come out invalid (the rest fly)
     confidence_noise: float  # spatially correlated jitter of the confidence test
+    baseline_m: float = BASELINE_M  # stereo baseline
+    subpixel_steps: int = SUBPIXEL_STEPS  # disparity quantisation: 1/steps pixel
+    correlated_share: float = 0.6  # share of the disparity error that is spatially correlated
+    edge_span: float = 0.04  # a 3x3 depth span above this share of the depth is an edge
 
 
 PRESETS: dict[str, Preset] = {
@@ -52,9 +58,9 @@ PRESETS: dict[str, Preset] = {
 class D415DepthModel:
     """Turns clean depth + IR of one camera into what a D415 would report."""
 
-    def __init__(self, fx: float, width: int, height: int, preset: str) -> None:
-        self.preset = PRESETS[preset]
-        self.fb = float(fx * BASELINE_M)  # disparity (px) x depth (m)
+    def __init__(self, fx: float, width: int, height: int, preset: str | Preset) -> None:
+        self.preset = PRESETS[preset] if isinstance(preset, str) else preset
+        self.fb = float(fx * self.preset.baseline_m)  # disparity (px) x depth (m)
         self.width, self.height = width, height
         self._low = (max(2, width // 8), max(2, height // 8))  # correlated noise grid (w, h)
         self._frame = width * height
@@ -83,7 +89,8 @@ class D415DepthModel:
         truth = np.empty((h, w), np.uint16)
         _sensor(
             depth, ir, confident, corr, fine, uniform, self.fb, p.subpixel,
-            p.edge_invalid, IR_NOISE_DN, noisy, truth,
+            p.edge_invalid, IR_NOISE_DN, p.subpixel_steps, p.correlated_share, p.edge_span,
+            noisy, truth,
         )  # fmt: skip
         return noisy, truth
 
@@ -183,6 +190,9 @@ def _sensor(
     subpixel: float,
     edge_invalid: float,
     ir_noise: float,
+    subpixel_steps: int,
+    correlated_share: float,
+    edge_span: float,
     out: npt.NDArray[np.uint16],
     truth: npt.NDArray[np.uint16],
 ) -> None:  # pragma: no cover - compiled
@@ -197,8 +207,11 @@ def _sensor(
     f32 = np.float32
     fb32 = f32(fb)
     far_cap, z_min, z_max = f32(2.0 * MAX_Z_M), f32(MIN_Z_M), f32(MAX_Z_M)
-    steps, inv_steps, mm_fb = f32(SUBPIXEL_STEPS), f32(1.0 / SUBPIXEL_STEPS), f32(fb * 1000.0)
-    sub_corr, sub_fine = f32(0.6 * subpixel), f32(0.8 * subpixel / 32.0)
+    steps, inv_steps, mm_fb = f32(subpixel_steps), f32(1.0 / subpixel_steps), f32(fb * 1000.0)
+    # the correlated and per-pixel parts add up (in variance) to `subpixel` RMS
+    sub_corr = f32(correlated_share * subpixel)
+    sub_fine = f32(np.sqrt(1.0 - correlated_share * correlated_share) * subpixel / 32.0)
+    span_edge = f32(edge_span)
     sigma_ir = f32(ir_noise / 32.0)
     invalid_byte = f32(int(edge_invalid * 256.0))
     inv_fly_range = f32(1.0) / max(f32(1.0), f32(256.0) - invalid_byte)
@@ -241,7 +254,7 @@ def _sensor(
             # depth edges (the 3x3 neighbourhood spans more than 4 % of the depth) either vanish
             # or fly: land between the nearest and farthest surface around them
             span = far - near
-            edge = span > f32(0.04) * z_row[x]
+            edge = span > span_edge * z_row[x]
             roll = f32(uniform[y, x])
             flying = edge & (roll >= invalid_byte)
             d_fly = fb32 / (near + span * ((roll - invalid_byte) * inv_fly_range))
