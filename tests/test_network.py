@@ -165,3 +165,108 @@ def test_onnxruntime_matches_torch_on_a_real_d415_frame(exported):
         ref = net(torch.from_numpy(depth), torch.from_numpy(mask)).numpy()
     (out,) = session.run(None, {"depth": depth, "mask": mask})
     assert np.abs(out - ref).max() < 1e-4
+
+
+# --- the residual and filtered forms --------------------------------------------------------------
+
+from capture_service.training.network import FORMS, edge_aware_mean, neighbours  # noqa: E402
+
+
+def sparse_scene(shape=(1, 1, 48, 64), seed=0):
+    """A slanted plane with a nearer box in front of it, noisy, 40 % invalid."""
+    g = torch.Generator().manual_seed(seed)
+    n, _, h, w = shape
+    y, x = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    clean = (2.0 + 0.01 * x + 0.005 * y).float().expand(n, 1, h, w).clone()
+    clean[..., 10:30, 20:40] = 1.2  # a step edge of 0.8 m
+    noisy = clean + 0.01 * torch.randn(shape, generator=g)
+    mask = (torch.rand(shape, generator=g) > 0.4).float()
+    return clean * mask, noisy * mask, mask
+
+
+def test_the_residual_form_starts_as_the_identity():
+    _, noisy, mask = sparse_scene()
+    net = DenoiserNet(ndf=4, form="residual").eval()
+    with torch.no_grad():
+        assert torch.equal(net(noisy, mask), noisy)
+
+
+def test_the_filtered_form_starts_as_its_edge_aware_filter():
+    _, noisy, mask = sparse_scene()
+    net = DenoiserNet(ndf=4, form="filtered").eval()
+    with torch.no_grad():
+        out = net(noisy, mask)
+        assert torch.allclose(out, edge_aware_mean(noisy, mask), atol=1e-6)
+        assert not torch.allclose(out, noisy, atol=1e-3)  # it does filter
+    assert ((out == 0) == (mask == 0)).all()
+
+
+def test_the_edge_aware_filter_smooths_surfaces_and_keeps_edges():
+    clean, noisy, mask = sparse_scene()
+    out = edge_aware_mean(noisy, mask)
+    valid = mask > 0
+    raw_err = (noisy - clean)[valid].abs().mean()
+    assert (out - clean)[valid].abs().mean() < 0.6 * raw_err
+    # no pixel of either side of the 0.8 m step is pulled towards the other
+    assert (out - clean)[valid].abs().max() < 0.06
+
+
+def test_neighbours_puts_each_window_pixel_in_its_channel():
+    x = torch.arange(30.0).reshape(1, 1, 5, 6)
+    n = neighbours(x, radius=1)
+    assert n.shape == (1, 9, 5, 6)
+    assert torch.equal(n[:, 4], x[:, 0])  # the centre
+    assert n[0, 0, 2, 3] == x[0, 0, 1, 2] and n[0, 8, 2, 3] == x[0, 0, 3, 4]
+    assert n[0, 0, 0, 0] == 0  # beyond the border
+
+
+@pytest.mark.parametrize("form", FORMS)
+def test_every_form_trains_and_keeps_holes_out(form):
+    """A few steps of supervised training move every form towards the truth, and whatever
+    sits under mask = 0 never changes the output."""
+    torch.manual_seed(0)
+    clean, noisy, mask = sparse_scene((2, 1, 48, 64))
+    net = DenoiserNet(ndf=4, form=form)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+
+    def loss() -> torch.Tensor:
+        return ((net(noisy, mask) - clean).abs() * mask).sum() / mask.sum()
+
+    first = float(loss())
+    for _ in range(15):
+        opt.zero_grad()
+        value = loss()
+        value.backward()
+        opt.step()
+    assert float(loss()) < first
+    garbage = noisy + (1 - mask) * 50
+    with torch.no_grad():
+        assert torch.allclose(net(noisy, mask) * mask, net(garbage, mask) * mask, atol=1e-5)
+
+
+@pytest.mark.parametrize("form", ["residual", "filtered"])
+def test_the_new_forms_export_and_match_onnxruntime(tmp_path, form):
+    torch.manual_seed(1)
+    net = DenoiserNet(ndf=4, form=form).eval()
+    with torch.no_grad():  # a non-zero output layer, as after training
+        net.net.dec1_1.conv.weight.normal_(0, 0.05)
+    path = tmp_path / f"{form}.onnx"
+    export(net, path)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    depth, mask = real_frame()
+    with torch.no_grad():
+        ref = net(torch.from_numpy(depth), torch.from_numpy(mask)).numpy()
+    (out,) = session.run(None, {"depth": depth, "mask": mask})
+    assert np.abs(out - ref).max() < 1e-4
+    assert np.abs(ref - depth).max() > 1e-3  # the correction is not nothing
+
+
+def test_the_filtered_form_keeps_float32_precision_under_bf16_autocast():
+    """bfloat16 keeps about 1 cm of a 3 m depth: the filter and the sum must not use it."""
+    _, noisy, mask = sparse_scene()
+    noisy = noisy + 1.5 * mask  # 2.7-3.6 m
+    net = DenoiserNet(ndf=4, form="filtered").eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(noisy, mask)
+    assert out.dtype == torch.float32
+    assert torch.allclose(out, edge_aware_mean(noisy, mask), atol=1e-5)

@@ -17,6 +17,15 @@ from capture_service.training.network import DenoiserNet, count_macs, count_para
 
 OPSET = 17
 ARCHITECTURE = "partial-convolution U-Net (Sterzentsenko et al., ICCV 2019)"
+FORM_DESCRIPTIONS = {
+    "direct": "the network's output is the depth (the paper's form)",
+    "residual": "depth + mask * mean_depth * 0.02 * f(depth / mean_depth); f starts at zero",
+    "filtered": (
+        "a 5x5 edge-aware weighted mean over valid pixels (range 2 % of depth, two passes) "
+        "inside the graph, plus a learned correction: gates on the differences to the 24 "
+        "neighbours in the filtered image and a residual; the correction starts at zero"
+    ),
+}
 
 
 def save_checkpoint(model: DenoiserNet, path: Path, training: dict[str, Any] | None = None,
@@ -26,6 +35,7 @@ def save_checkpoint(model: DenoiserNet, path: Path, training: dict[str, Any] | N
         {
             "format": "capture-service/denoiser-checkpoint/1",
             "ndf": model.net.ndf,
+            "form": model.form,
             "depth_clip_m": list(depth_clip_m),
             "training": training or {"data": "none (untrained)", "steps": 0},
             "state_dict": model.state_dict(),
@@ -47,7 +57,7 @@ def load_checkpoint(path: Path) -> tuple[DenoiserNet, dict[str, Any]]:
         raise UserError(f"{path}: not a readable checkpoint ({exc})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != "capture-service/denoiser-checkpoint/1":
         raise UserError(f"{path}: not a capture-service denoiser checkpoint")
-    model = DenoiserNet(int(ckpt["ndf"]))
+    model = DenoiserNet(int(ckpt["ndf"]), str(ckpt.get("form", "direct")))
     model.load_state_dict(ckpt["state_dict"])
     return model.eval(), ckpt
 
@@ -74,6 +84,8 @@ def export_onnx(
         "name": out.stem,
         "architecture": ARCHITECTURE,
         "ndf": model.net.ndf,
+        "form": model.form,
+        "form_description": FORM_DESCRIPTIONS[model.form],
         "parameters": count_parameters(model),
         "gmac_640x360": round(count_macs(model.net, 360, 640) / 1e9, 3),
         "inputs": {
@@ -81,7 +93,11 @@ def export_onnx(
             "mask": "float32 (N, 1, H, W), 1 where depth > 0",
         },
         "outputs": {"denoised": "float32 (N, 1, H, W), metres; multiply by mask"},
-        "input_normalisation": "none: depth in metres",
+        "input_normalisation": (
+            "none: depth in metres"
+            if model.form == "direct"
+            else "inside the graph: depth divided by the image's mean valid depth"
+        ),
         "depth_clip_m": ckpt["depth_clip_m"],
         "training": ckpt["training"],
         "metrics": metrics or {},
@@ -115,7 +131,7 @@ def _from_onnx(path: Path) -> tuple[DenoiserNet, dict[str, Any]]:
         raise UserError(
             f"{path}: cannot read the model and its card {card_path.name} ({exc})"
         ) from None
-    model = DenoiserNet(int(card["ndf"]))
+    model = DenoiserNet(int(card["ndf"]), str(card.get("form", "direct")))
     weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
     state = model.state_dict()
     missing = sorted(set(state) - set(weights))
@@ -125,6 +141,7 @@ def _from_onnx(path: Path) -> tuple[DenoiserNet, dict[str, Any]]:
     ckpt = {
         "format": "capture-service/denoiser-checkpoint/1",
         "ndf": card["ndf"],
+        "form": card.get("form", "direct"),
         "depth_clip_m": card["depth_clip_m"],
         "training": card["training"],
         "state_dict": model.state_dict(),

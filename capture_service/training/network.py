@@ -8,6 +8,19 @@ between calls, so one model exports to ONNX and serves several threads.
 
 Shapes: depth and mask are `(N, 1, H, W)` with H and W multiples of 8 (`DenoiserNet` pads and
 crops other sizes).
+
+`DenoiserNet` wraps the U-Net in one of three forms (`FORMS`):
+
+- `direct`, the paper's: the network's output is the depth.
+- `residual`: `depth + mask · s · f(depth / s, mask)`, s the image's mean valid depth, the
+  output layer initialised to zero, so that an untrained model is the identity and one model
+  serves 0.3-4 m.
+- `filtered`: an edge-aware weighted mean over valid pixels (`edge_aware_mean`) runs inside
+  the graph, and the network learns a correction on top of it: per pixel, gates on the
+  differences to its 24 neighbours in the filtered image (which can move a flying pixel onto
+  the surface beside it, whatever the size of the jump) plus a small residual. Its output
+  layer starts at zero too, so an untrained model is the filter: never worse than a good
+  classical filter, and the input's precision is kept wherever the correction is small.
 """
 
 from __future__ import annotations
@@ -17,6 +30,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 MULTIPLE = 8  # three stride-2 stages
+FORMS = ("direct", "residual", "filtered")
+RESIDUAL_SCALE = 0.02  # a correction output of 1 moves the depth by 2 % of the mean depth
+FILTER_RADIUS = 2  # the filter's and the gates' 5x5 window
+FILTER_RANGE = 0.02  # the filter's range weight: depth differences relative to the depth
+FILTER_PASSES = 2
 
 
 def partial_conv2d(
@@ -104,15 +122,16 @@ def _up(x: Tensor) -> Tensor:
 
 
 class PartialUNet(nn.Module):
-    """The denoiser: `(depth, mask)` `(N, 1, H, W)` -> denoised depth `(N, 1, H, W)`, H and W
-    multiples of 8. Width `ndf` (8 in the paper)."""
+    """The denoiser: `(x, mask)`, x `(N, c_in, H, W)` (depth in the paper), mask
+    `(N, 1, H, W)` -> `(N, c_out, H, W)`, H and W multiples of 8. Width `ndf` (8 in the
+    paper)."""
 
-    def __init__(self, ndf: int = 8) -> None:
+    def __init__(self, ndf: int = 8, c_in: int = 1, c_out: int = 1) -> None:
         super().__init__()
         self.ndf = ndf
         c1, c2, c4, c8 = ndf, 2 * ndf, 4 * ndf, 8 * ndf
         # encoder: 9 partial convolutions, each followed by ELU
-        self.enc1_1 = PartialBlock(1, c1, 7)
+        self.enc1_1 = PartialBlock(c_in, c1, 7)
         self.enc1_2 = PartialBlock(c1, c2, 5)
         self.enc2_1 = PartialBlock(c2, c4, 3, stride=2)
         self.enc2_2 = PartialBlock(c4, c4)
@@ -136,7 +155,7 @@ class PartialUNet(nn.Module):
         self.dec2_1 = PartialBlock(c4, c2)
         self.fuse1 = Fuse(2 * c2, c2)
         self.dec1_2 = PartialBlock(c2, c1)
-        self.dec1_1 = PartialBlock(c1, 1, act=False)
+        self.dec1_1 = PartialBlock(c1, c_out, act=False)
 
     def forward(self, depth: Tensor, mask: Tensor) -> Tensor:
         out, m = self.enc1_1(depth, mask)
@@ -166,14 +185,57 @@ class PartialUNet(nn.Module):
         return out
 
 
-class DenoiserNet(nn.Module):
-    """`PartialUNet` for any H and W: pads with invalid (zero) pixels to a multiple of 8 and
-    crops back. This is the module exported to ONNX (inputs `depth`, `mask`; output
-    `denoised`, all `(N, 1, H, W)` float32 metres)."""
+def neighbours(x: Tensor, radius: int = FILTER_RADIUS) -> Tensor:
+    """The values of each pixel's (2r+1)^2 window, zero beyond the border: `(N, 1, H, W)` ->
+    `(N, (2r+1)^2, H, W)`, window row-major (the centre is channel (2r+1)^2 // 2). A
+    convolution with one-hot kernels: one fast operator in the exported graph."""
+    k = 2 * radius + 1
+    eye = torch.eye(k * k, dtype=x.dtype, device=x.device).reshape(k * k, 1, k, k)
+    return F.conv2d(x, eye, padding=radius)
 
-    def __init__(self, ndf: int = 8) -> None:
+
+def edge_aware_mean(
+    depth: Tensor,
+    mask: Tensor,
+    radius: int = FILTER_RADIUS,
+    relative_range: float = FILTER_RANGE,
+    passes: int = FILTER_PASSES,
+) -> Tensor:
+    """A weighted mean over each valid pixel's window of valid pixels, weight
+    exp(-((d_j - d_i) / (relative_range · d_i))^2), applied `passes` times: smooths a surface
+    and leaves its edges alone. `(N, 1, H, W)` metres -> `(N, 1, H, W)`, zero where `mask` is."""
+    m_n = neighbours(mask, radius)  # (N, K, H, W)
+    for _ in range(passes):
+        d_n = neighbours(depth, radius)  # (N, K, H, W)
+        scale = relative_range * depth + 1e-6
+        weight = m_n * torch.exp(-torch.square((d_n - depth) / scale))
+        total = weight.sum(1, keepdim=True)
+        depth = (weight * d_n).sum(1, keepdim=True) / total.clamp(min=1e-6) * mask
+    return depth
+
+
+def _mean_depth(depth: Tensor, mask: Tensor) -> Tensor:
+    """Each image's mean valid depth `(N, 1, 1, 1)`, 1 m for an empty image."""
+    count = mask.sum((2, 3), keepdim=True)
+    total = (depth * mask).sum((2, 3), keepdim=True)
+    return torch.where(count > 0, total / count.clamp(min=1.0), torch.ones_like(total))
+
+
+class DenoiserNet(nn.Module):
+    """`PartialUNet` in one of `FORMS` (see the module docstring), for any H and W: pads with
+    invalid (zero) pixels to a multiple of 8 and crops back. This is the module exported to
+    ONNX (inputs `depth`, `mask`; output `denoised`, all `(N, 1, H, W)` float32 metres)."""
+
+    def __init__(self, ndf: int = 8, form: str = "direct") -> None:
         super().__init__()
-        self.net = PartialUNet(ndf)
+        if form not in FORMS:
+            raise ValueError(f"unknown network form {form!r} (known: {', '.join(FORMS)})")
+        self.form = form
+        k = (2 * FILTER_RADIUS + 1) ** 2
+        c_in, c_out = {"direct": (1, 1), "residual": (1, 1), "filtered": (2, k)}[form]
+        self.net = PartialUNet(ndf, c_in, c_out)
+        if form != "direct":  # start as the identity (residual) or the filter (filtered)
+            nn.init.zeros_(self.net.dec1_1.conv.weight)
 
     def forward(self, depth: Tensor, mask: Tensor) -> Tensor:
         h, w = depth.shape[-2], depth.shape[-1]
@@ -181,8 +243,37 @@ class DenoiserNet(nn.Module):
         pad_w = (MULTIPLE - w % MULTIPLE) % MULTIPLE
         depth_p = F.pad(depth, (0, pad_w, 0, pad_h))
         mask_p = F.pad(mask, (0, pad_w, 0, pad_h))
-        out = self.net(depth_p, mask_p)
+        if self.form == "direct":
+            out = self.net(depth_p, mask_p)
+        elif self.form == "residual":
+            s = _mean_depth(depth_p, mask_p)  # (N, 1, 1, 1)
+            correction = self.net(depth_p / s * mask_p, mask_p)
+            out = depth_p + mask_p * s * RESIDUAL_SCALE * correction
+        else:
+            out = self._filtered(depth_p, mask_p)
         return out[..., :h, :w]
+
+    def _filtered(self, depth: Tensor, mask: Tensor) -> Tensor:
+        # the filter and the final sum stay in float32 under bf16 autocast: bfloat16 keeps
+        # about 1 cm of a 3 m depth, only the network's correction may be that coarse
+        fp32 = torch.autocast(device_type=depth.device.type, enabled=False)
+        with fp32:
+            depth, mask = depth.float(), mask.float()
+            base = edge_aware_mean(depth, mask)  # (N, 1, H, W)
+            s = _mean_depth(depth, mask)
+            x = torch.cat(((base / s - 1.0) * mask, (depth - base) / (RESIDUAL_SCALE * s)), 1)
+        out = self.net(x, mask)  # (N, K, H, W): K - 1 gates and the residual at the centre
+        with fp32:
+            out = out.float()
+            centre = out.shape[1] // 2
+            b_n, m_n = neighbours(base), neighbours(mask)  # (N, K, H, W)
+            # the centre's "difference to itself" is zero: its channel carries the residual
+            diffs = (b_n - base) * m_n
+            gates = torch.cat((out[:, :centre], out[:, centre + 1 :]), 1)
+            diffs = torch.cat((diffs[:, :centre], diffs[:, centre + 1 :]), 1)
+            moved = (gates * diffs).sum(1, keepdim=True)
+            residual = out[:, centre : centre + 1] * RESIDUAL_SCALE * s
+            return (base + moved + residual) * mask
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -209,7 +300,8 @@ def count_macs(model: PartialUNet, height: int, width: int) -> int:
     try:
         with torch.no_grad():
             model.eval()
-            model(torch.ones(1, 1, height, width), torch.ones(1, 1, height, width))
+            c_in = model.enc1_1.conv.weight.shape[1]
+            model(torch.ones(1, c_in, height, width), torch.ones(1, 1, height, width))
     finally:
         for h in handles:
             h.remove()
