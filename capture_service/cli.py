@@ -176,31 +176,88 @@ def build_parser() -> argparse.ArgumentParser:
     denoise.set_defaults(handler=cmd_denoise)
 
     train = sub.add_parser(
-        "train", help="train the denoiser, supervised on mock-rig frames (train extra)"
+        "train",
+        help="train the denoiser on procedural worlds: supervised, or self-supervised on "
+        "multi-view sets as in the paper (train extra)",
     )
     train.add_argument("-o", "--output", type=Path, required=True, metavar="CHECKPOINT.pt")
-    train.add_argument("--steps", type=int, default=1500)
-    train.add_argument("--batch", type=int, default=4)
-    train.add_argument("--crop", type=int, default=128, help="square crop size in pixels")
-    train.add_argument("--lr", type=float, default=1e-3)
+    train.add_argument(
+        "--mode", choices=["supervised", "self-supervised"], default="supervised",
+        help="supervised against synthetic truth, or the paper's multi-view photometric "
+        "self-supervision (truth only for the validation curve)",
+    )  # fmt: skip
+    train.add_argument(
+        "--form", choices=["direct", "residual", "filtered"], default="filtered",
+        help="the network's output form (see docs/model-format.md)",
+    )  # fmt: skip
+    train.add_argument("--steps", type=int, default=20000, help="the run's total steps")
+    train.add_argument("--batch", type=int, default=4, help="supervised crops per step")
+    train.add_argument("--crop", type=int, default=160, help="supervised crop size in pixels")
+    train.add_argument("--lr", type=float, default=3e-4)
     train.add_argument("--ndf", type=int, default=8, help="network width (8 in the paper)")
+    train.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument(
+        "--precision", choices=["auto", "fp32", "bf16"], default="auto",
+        help="bf16 autocast (auto: on CPUs with AMX or AVX-512 BF16)",
+    )  # fmt: skip
+    train.add_argument(
+        "--terms", default="photometric,depth,normal",
+        help="self-supervised loss terms, comma-separated (the paper's ablation)",
+    )  # fmt: skip
+    train.add_argument(
+        "--checkpoint-every", type=float, default=180.0, metavar="S",
+        help="rewrite the checkpoint every S seconds",
+    )  # fmt: skip
+    train.add_argument("--validate-every", type=int, default=500, metavar="STEPS")
+    train.add_argument(
+        "--resume", action="store_true", help="continue the run in --output where it stopped"
+    )
+    train.add_argument(
+        "--time-limit", type=float, metavar="MIN",
+        help="stop after MIN minutes with a checkpoint (continue later with --resume)",
+    )  # fmt: skip
     train.add_argument(
         "--init",
         type=Path,
         metavar="CHECKPOINT.pt|MODEL.onnx",
-        help="continue from a checkpoint, or from an exported model with its card",
+        help="start from a checkpoint, or from an exported model with its card",
     )
     train.set_defaults(handler=cmd_train)
 
     evaluate = sub.add_parser(
-        "evaluate", help="error of raw, bilateral and a model against held-out mock truth"
+        "evaluate",
+        help="score models against raw depth and tuned classical filters on held-out "
+        "scene families and noise settings (and on real D415 frames)",
     )
-    evaluate.add_argument("model", type=Path, metavar="MODEL.onnx")
-    evaluate.add_argument("--frames", type=int, default=10, help="frames per camera")
+    evaluate.add_argument("models", type=Path, nargs="+", metavar="MODEL.onnx")
+    evaluate.add_argument(
+        "--worlds", type=int, default=2, help="test worlds per family and noise setting"
+    )
+    evaluate.add_argument(
+        "--real", type=Path, action="append", default=[], metavar="DEPTH.png",
+        help="a real D415 depth PNG (uint16 mm) with device_repository.json beside it",
+    )  # fmt: skip
+    evaluate.add_argument(
+        "--out", type=Path, default=Path("benchmarks/results"), metavar="DIR",
+        help="where the report goes (benchmarks/results)",
+    )  # fmt: skip
+    evaluate.add_argument("--stem", default="denoise_quality", help="the report's file name")
+    evaluate.add_argument(
+        "--cameras", type=int, default=4, choices=[1, 2, 3, 4], help="cameras per test world"
+    )
+    evaluate.add_argument(
+        "--tuning-worlds", type=int, default=1, help="tuning worlds per family and setting"
+    )
+    evaluate.add_argument(
+        "--filters", default=",".join(["bilateral", "rs-spatial", "rs-spatial-temporal", "edge-aware-mean"]),
+        help="the classical filters to tune and compare, comma-separated",
+    )  # fmt: skip
     _add_engine_flags(evaluate)
     evaluate.add_argument(
-        "--update-card", action="store_true", help="write the figures into the model card"
-    )
+        "--update-card", action="store_true",
+        help="write the figures into the (first) model's card",
+    )  # fmt: skip
     evaluate.set_defaults(handler=cmd_evaluate)
 
     export = sub.add_parser(
@@ -488,31 +545,45 @@ def _train_extra(module: str) -> Any:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    supervised = _train_extra("capture_service.training.supervised")
-    settings = supervised.TrainSettings(
-        steps=args.steps, batch=args.batch, crop=args.crop, lr=args.lr, ndf=args.ndf, init=args.init
-    )
-    training = supervised.train(args.output, settings)
-    print(f"wrote {args.output}: {training['steps']} steps in {training['wall_time_s']} s")
+    trainer = _train_extra("capture_service.training.trainer")
+    terms = tuple(t for t in args.terms.split(",") if t)
+    unknown = sorted(set(terms) - {"photometric", "depth", "normal"})
+    if unknown:
+        raise UserError(
+            f"--terms: unknown term(s) {unknown}; choose from photometric, depth, normal"
+        )
+    settings = trainer.TrainSettings(
+        mode=args.mode, form=args.form, steps=args.steps, batch=args.batch, crop=args.crop,
+        lr=args.lr, ndf=args.ndf, threads=args.threads, seed=args.seed,
+        bf16={"auto": None, "fp32": False, "bf16": True}[args.precision],
+        checkpoint_every_s=args.checkpoint_every, validate_every=args.validate_every,
+        terms=terms, init=str(args.init) if args.init else None,
+    )  # fmt: skip
+    history = trainer.train(
+        args.output, settings, resume=args.resume,
+        time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
+    )  # fmt: skip
+    run = history["runs"][-1]
+    print(f"wrote {args.output}: {run['steps']} steps in {run['wall_time_s']} s")
     return 0
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from capture_service.denoise.evaluation import evaluate
+    from capture_service.denoise import benchmark
 
     if args.update_card and args.precision != "fp32":
         raise UserError(
             "--update-card records the model's own (fp32) errors; leave out --precision bf16"
         )
-    metrics = evaluate(
-        args.model, frames_per_camera=args.frames, engine=args.engine, precision=args.precision
-    )
-    print(json.dumps(metrics, indent=2))
+    specs = [benchmark.ModelSpec(p, args.engine, args.precision) for p in args.models]
+    filters = [f for f in args.filters.split(",") if f]
+    results = benchmark.run(
+        specs, args.out, args.stem, test_worlds=args.worlds, test_cameras=args.cameras,
+        tuning_worlds=args.tuning_worlds, real_frames=args.real, filters=filters,
+    )  # fmt: skip
+    print((args.out / f"{args.stem}.md").read_text())
     if args.update_card:
-        card_path = args.model.with_suffix(".json")
-        card = json.loads(card_path.read_text())
-        card["metrics"] = metrics
-        card_path.write_text(json.dumps(card, indent=2) + "\n")
+        benchmark.update_card(args.models[0], results, specs[0].name)
     return 0
 
 

@@ -107,22 +107,21 @@ def test_the_runtime_never_imports_torch(model_path):
 
 def test_train_export_evaluate_round_trip(tmp_path, capsys):
     ckpt, onnx_path = tmp_path / "t.pt", tmp_path / "t.onnx"
-    assert (
-        main(
-            ["train", "-o", str(ckpt), "--steps", "3", "--batch", "2", "--crop", "64", "--ndf", "2"]
-        )
-        == 0
-    )
+    train = ["train", "-o", str(ckpt), "--steps", "3", "--batch", "2", "--crop", "64"]
+    assert main([*train, "--ndf", "2", "--threads", "1", "--validate-every", "1000"]) == 0
     assert main(["export", str(ckpt), "-o", str(onnx_path)]) == 0
     card = json.loads(onnx_path.with_suffix(".json").read_text())
-    assert card["training"]["steps"] == 3 and card["training"]["kind"].startswith("supervised")
+    run = card["training"]["runs"][-1]
+    assert run["steps"] == 3 and run["mode"] == "supervised" and card["form"] == "filtered"
     capsys.readouterr()
-    assert main(["evaluate", str(onnx_path), "--frames", "1", "--update-card"]) == 0
-    metrics = json.loads(capsys.readouterr().out)
-    assert set(metrics) >= {"raw", "bilateral", "model", "pixels", "held_out"}
-    assert metrics["pixels"] > 100_000 and metrics["raw"]["mae_mm"] > 0
-    assert json.loads(onnx_path.with_suffix(".json").read_text())["metrics"] == metrics
-    assert "realsense" in metrics  # librealsense's filters, where pyrealsense2 loads
+    args = ["evaluate", str(onnx_path), "--worlds", "1", "--cameras", "1", "--filters", ""]
+    assert main([*args, "--out", str(tmp_path), "--update-card"]) == 0
+    report = capsys.readouterr().out
+    assert "## tabletop / d415_rough" in report and "| t |" in report
+    metrics = json.loads(onnx_path.with_suffix(".json").read_text())["metrics"]
+    assert set(metrics["overall"]) == {"raw", "t"}
+    assert metrics["overall"]["raw"]["mae_mm"] > 0
+    assert (tmp_path / "denoise_quality.json").is_file()
 
     # an exported model trains on without its checkpoint: the weights come back exactly
     from capture_service.training.export import load_checkpoint
@@ -133,8 +132,9 @@ def test_train_export_evaluate_round_trip(tmp_path, capsys):
         from_ckpt.state_dict().items(), from_onnx.state_dict().values(), strict=True
     ):
         assert torch.equal(a, b), k
-    assert info["training"]["steps"] == 3
+    assert info["training"]["runs"][-1]["steps"] == 3
     more = tmp_path / "more.pt"
     args = ["train", "-o", str(more), "--init", str(onnx_path), "--steps", "2", "--batch", "2"]
-    assert main([*args, "--crop", "64"]) == 0
-    assert torch.load(more, weights_only=True)["training"]["total_steps"] == 5
+    assert main([*args, "--crop", "64", "--threads", "1", "--validate-every", "1000"]) == 0
+    history = torch.load(more, weights_only=False)["training"]
+    assert history["total_steps"] == 5 and len(history["runs"]) == 2

@@ -209,10 +209,11 @@ def test_evaluate_runs_the_chosen_engine(capsys, tmp_path):
     model.write_bytes(DEFAULT_MODEL.read_bytes())
     card = DEFAULT_MODEL.with_suffix(".json").read_text()
     model.with_suffix(".json").write_text(card)
-    args = ["evaluate", str(model), "--frames", "1", "--engine", "openvino"]
+    args = ["evaluate", str(model), "--worlds", "1", "--cameras", "1", "--filters", ""]
+    args += ["--out", str(tmp_path), "--engine", "openvino"]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert '"OpenVINO CPU (fp32)"' in out
+    assert "OpenVINO CPU (fp32)" in out
     assert main([*args, "--precision", "bf16", "--update-card"]) == 2
     assert "--update-card records the model's own (fp32) errors" in capsys.readouterr().err
     assert model.with_suffix(".json").read_text() == card

@@ -1,0 +1,141 @@
+"""Training data from the procedural worlds: a pool of rendered worlds, fresh sensor noise on
+every draw.
+
+Rendering a world's four views costs about 0.1 s and the sensor model 2 ms a view, so the pool
+keeps a few clean renders and replaces one every few draws: every batch gets new noise, and the
+worlds turn over fast enough that no crop is seen twice with the same noise.
+
+Seeds: training worlds take seeds from `TRAIN_SEED_BASE` up, validation and evaluation ones
+from their own bases (`capture_service.denoise.benchmark`), so no world is in two splits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from capture_service.sources.mock.worlds import (
+    TRAIN_FAMILIES,
+    TRAIN_NOISE,
+    CleanView,
+    WorldRenderer,
+    WorldSet,
+)
+
+TRAIN_SEED_BASE = 1_000_000
+
+
+@dataclass
+class Batch:
+    """Tensors of one training step, metres; `truth` is for supervised training and validation
+    only, never for the self-supervised loss."""
+
+    depth: torch.Tensor  # (B, 1, H, W), 0 = invalid
+    mask: torch.Tensor  # (B, 1, H, W)
+    truth: torch.Tensor  # (B, 1, H, W), 0 = unknown
+    ir: torch.Tensor  # (B, 1, H, W) in [0, 1]
+    K: torch.Tensor  # (B, 3, 3)
+    T_rig_camera: torch.Tensor  # (B, 4, 4)
+
+
+class WorldPool:
+    """Rendered training worlds, turned over as they are drawn from."""
+
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        size: int = 8,
+        refresh_every: int = 4,
+        width: int = 640,
+        height: int = 360,
+        families: tuple[str, ...] = TRAIN_FAMILIES,
+        noise: tuple[str, ...] = TRAIN_NOISE,
+    ) -> None:
+        self.rng = rng
+        self.renderer = WorldRenderer(width, height)
+        self.families, self.noise = families, noise
+        self.refresh_every = refresh_every
+        self._next_seed = TRAIN_SEED_BASE + int(rng.integers(0, 1 << 30))
+        self._pool = [self._render() for _ in range(size)]
+        self._draws = 0
+
+    def _render(self, family: str | None = None, seed: int | None = None) -> tuple[str, int, list[CleanView]]:  # fmt: skip
+        if family is None or seed is None:
+            family = self.families[int(self.rng.integers(len(self.families)))]
+            seed = self._next_seed
+            self._next_seed += 1
+        return family, seed, self.renderer.clean(family, seed)
+
+    def state(self) -> dict[str, object]:
+        """What `restore` needs to go on exactly as this pool would (with the generator's own
+        state saved beside it)."""
+        return {
+            "worlds": [(family, seed) for family, seed, _ in self._pool],
+            "draws": self._draws,
+            "next_seed": self._next_seed,
+        }
+
+    def restore(self, state: dict[str, object]) -> None:
+        worlds = state["worlds"]
+        assert isinstance(worlds, list)
+        self._pool = [self._render(str(f), int(s)) for f, s in worlds]
+        self._draws = int(str(state["draws"]))
+        self._next_seed = int(str(state["next_seed"]))
+
+    def draw(self) -> WorldSet:
+        """One world of the pool with a fresh draw of sensor noise, every camera."""
+        self._draws += 1
+        if self._draws % self.refresh_every == 0:
+            self._pool[int(self.rng.integers(len(self._pool)))] = self._render()
+        family, seed, clean = self._pool[int(self.rng.integers(len(self._pool)))]
+        noise = self.noise[int(self.rng.integers(len(self.noise)))]
+        return self.renderer.noisy(clean, noise, self.rng, family, seed)
+
+    def crops(self, batch: int, crop: int) -> Batch:
+        """`batch` random square crops of random views (supervised training)."""
+        depth, truth, ir, K, T = [], [], [], [], []
+        for _ in range(batch):
+            world = self.draw()
+            view = world.views[int(self.rng.integers(len(world.views)))]
+            h, w = view.depth.shape
+            y = int(self.rng.integers(0, h - crop + 1))
+            x = int(self.rng.integers(0, w - crop + 1))
+            depth.append(view.depth[y : y + crop, x : x + crop])
+            truth.append(view.truth[y : y + crop, x : x + crop])
+            ir.append(view.ir[y : y + crop, x : x + crop])
+            k = view.intrinsics.matrix()
+            k[0, 2] -= x
+            k[1, 2] -= y
+            K.append(k)
+            T.append(view.T_rig_camera)
+        return _batch(depth, truth, ir, K, T)
+
+
+def world_batch(world: WorldSet) -> Batch:
+    """Every view of one synchronised set, whole (self-supervised training)."""
+    v = world.views
+    return _batch(
+        [x.depth for x in v], [x.truth for x in v], [x.ir for x in v],
+        [x.intrinsics.matrix() for x in v], [x.T_rig_camera for x in v],
+    )  # fmt: skip
+
+
+def _batch(
+    depth: list[npt.NDArray[np.uint16]],
+    truth: list[npt.NDArray[np.uint16]],
+    ir: list[npt.NDArray[np.uint8]],
+    K: list[npt.NDArray[np.float64]],
+    T: list[npt.NDArray[np.float64]],
+) -> Batch:
+    d = torch.from_numpy(np.stack(depth)[:, None].astype(np.float32) * np.float32(0.001))
+    return Batch(
+        depth=d,
+        mask=(d > 0).float(),
+        truth=torch.from_numpy(np.stack(truth)[:, None].astype(np.float32) * np.float32(0.001)),
+        ir=torch.from_numpy(np.stack(ir)[:, None].astype(np.float32) / np.float32(255.0)),
+        K=torch.from_numpy(np.stack(K).astype(np.float32)),
+        T_rig_camera=torch.from_numpy(np.stack(T).astype(np.float32)),
+    )

@@ -1,0 +1,84 @@
+"""The training loop: checkpoints, exact resume, curves, progress, both modes."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import cv2
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from capture_service.errors import UserError  # noqa: E402
+from capture_service.sources.mock.worlds import WorldRenderer  # noqa: E402
+from capture_service.training.data import world_batch  # noqa: E402
+from capture_service.training.network import DenoiserNet  # noqa: E402
+from capture_service.training.trainer import TrainSettings, _self_supervised, train  # noqa: E402
+
+TINY = dict(steps=6, batch=2, crop=48, threads=1, validate_every=3, validation_crop=(48, 64),
+            checkpoint_every_s=1e9, ndf=4, bf16=False)  # fmt: skip
+
+
+def weights(path):
+    return torch.load(path, weights_only=False)["state_dict"]
+
+
+def test_a_run_writes_its_checkpoint_curve_and_history(tmp_path, caplog):
+    out = tmp_path / "run.pt"
+    with caplog.at_level(logging.INFO, logger="capture_service.training.trainer"):
+        history = train(out, TrainSettings(**TINY))
+    run = history["runs"][-1]
+    assert run["steps"] == 6 and run["mode"] == "supervised" and run["form"] == "filtered"
+    assert run["command"].startswith("capture-service") and run["wall_time_s"] > 0
+    assert "procedural worlds" in run["data"]
+    curve = json.loads((tmp_path / "run.curve.json").read_text())
+    assert [c["step"] for c in curve] == [0, 3, 6]
+    assert all(c["raw_mae_mm"] > 0 and np.isfinite(c["val_mae_mm"]) for c in curve)
+    png = cv2.imread(str(tmp_path / "run.curve.png"))
+    assert png is not None and png.shape[2] == 3
+    assert any("steps/s" in r.message and "ETA" in r.message for r in caplog.records)
+    with pytest.raises(UserError, match="--resume"):
+        train(out, TrainSettings(**TINY))
+    with pytest.raises(UserError, match="nothing to resume"):
+        train(tmp_path / "none.pt", TrainSettings(**TINY), resume=True)
+
+
+def test_a_stopped_run_resumes_exactly(tmp_path):
+    """Stopping after 3 steps and resuming gives the weights of an uninterrupted run: the
+    optimiser, schedule, random generators and data pool all come back."""
+    straight, split = tmp_path / "straight.pt", tmp_path / "split.pt"
+    train(straight, TrainSettings(**TINY))
+    train(split, TrainSettings(**TINY), stop_at=3)
+    assert torch.load(split, weights_only=False)["step"] == 3
+    history = train(split, TrainSettings(**TINY), resume=True)
+    a, b = weights(straight), weights(split)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    sessions = history["runs"][-1]["sessions"]
+    assert [(x["from_step"], x["to_step"]) for x in sessions] == [(0, 3), (3, 6)]
+
+
+def test_a_time_limit_stops_with_a_checkpoint(tmp_path):
+    out = tmp_path / "limited.pt"
+    train(out, TrainSettings(**{**TINY, "steps": 10_000}), time_limit_s=0.5)
+    state = torch.load(out, weights_only=False)
+    assert 0 < state["step"] < 10_000
+
+
+def test_self_supervised_training_runs_without_the_truth(tmp_path):
+    settings = TrainSettings(**{**TINY, "mode": "self-supervised", "steps": 2}, ssl_width=96, ssl_height=54)  # fmt: skip
+    history = train(tmp_path / "ssl.pt", settings)
+    assert history["runs"][-1]["mode"] == "self-supervised"
+    # the loss is the same whatever the clean depth says
+    world = WorldRenderer(96, 54).sample("clutter_room", "d415_random", 1)
+    batch = world_batch(world)
+    model = DenoiserNet(4, "filtered")
+    step = _self_supervised(("photometric", "depth", "normal"))
+    first = step(model, batch)
+    batch.truth = torch.rand_like(batch.truth) * 5
+    second = step(model, batch)
+    assert set(first) >= {"total", "photometric", "depth", "normal"}
+    assert torch.equal(first["total"], second["total"])
+    first["total"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
