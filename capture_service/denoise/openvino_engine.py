@@ -69,18 +69,31 @@ def _output_layer_inputs(model: Any) -> list[Any] | None:
             convs.append(node)
             continue
         frontier.extend(i.get_source_output().get_node() for i in node.inputs())
-    if len(convs) != 2:
-        return None
 
-    def in_channels(conv: Any) -> int:
-        shape = conv.input(1).get_partial_shape()
-        return shape[1].get_length() if shape[1].is_static else -1
+    def channels(conv: Any, axis: int) -> int:
+        shape = conv.input(1).get_partial_shape()  # the weights: (out, in, kh, kw)
+        return shape[axis].get_length() if shape[axis].is_static else -1
 
-    convs.sort(key=in_channels)
-    mask_conv, feature_conv = convs
-    if in_channels(mask_conv) != 1 or in_channels(feature_conv) <= 1:
+    # the output layer reads features (several channels); its coverage count is 1 -> 1. Other
+    # convolutions on the way back (a filter's one-hot windows, 1 -> many) stay in the tail.
+    features = [c for c in convs if channels(c, 1) > 1]
+    coverage = [c for c in convs if channels(c, 1) == 1 and channels(c, 0) == 1]
+    if len(features) != 1 or len(coverage) != 1:
         return None
-    return [feature_conv.input(0).get_source_output(), mask_conv.input(0).get_source_output()]
+    return [features[0].input(0).get_source_output(), coverage[0].input(0).get_source_output()]
+
+
+def _reached(model: Any) -> set[int]:
+    """Instance ids of the nodes that `model`'s results depend on."""
+    seen: set[int] = set()
+    frontier = [r for r in model.get_results()]
+    while frontier:
+        node = frontier.pop()
+        if node.get_instance_id() in seen:
+            continue
+        seen.add(node.get_instance_id())
+        frontier.extend(i.get_source_output().get_node() for i in node.inputs())
+    return seen
 
 
 def _recent(cache: OrderedDict[K, V], key: K, make: Callable[[], V], keep: int) -> V:
@@ -106,7 +119,7 @@ class _Program:
         """A fresh chain of infer requests, each part reading its predecessor's outputs."""
         chain = [part.create_infer_request() for part in self.parts]
         for before, after in itertools.pairwise(chain):
-            for k in range(len(after.model_inputs)):
+            for k in range(len(before.model_outputs)):
                 after.set_input_tensor(k, before.get_output_tensor(k))
         return chain
 
@@ -158,8 +171,15 @@ class OpenVinoEngine:
                 )
                 tensor.replace(param.output(0))
                 params.append(param)
-            tail = ov.Model([r.output(0) for r in tail_src.get_results()], params, "tail")
-        except RuntimeError:  # the tail still reaches an input of the whole model
+            # a tail may read the model's own inputs as well (the filtered form computes its
+            # filter again there, in fp32): they stay inputs of the tail
+            reached = _reached(tail_src)
+            tail = ov.Model(
+                [r.output(0) for r in tail_src.get_results()],
+                params + [p for p in tail_src.get_parameters() if p.get_instance_id() in reached],
+                "tail",
+            )
+        except RuntimeError:
             return None
         return head, tail
 
@@ -203,8 +223,15 @@ class OpenVinoEngine:
             chains, shape, lambda: self._program_for(shape).requests(), self.SHAPES_KEPT
         )
         # shared: no copies in or out of the requests but the last one below
-        chain[0].infer({"depth": depth, "mask": mask}, share_inputs=True, share_outputs=True)
-        for request in chain[1:]:
+        inputs = {"depth": depth, "mask": mask}
+        chain[0].infer(inputs, share_inputs=True, share_outputs=True)
+        for before, request in itertools.pairwise(chain):
+            # a tail that reads the model's inputs too gets them by index: passing them by
+            # name to infer() rebinds every input, the chained ones included
+            for k in range(len(before.model_outputs), len(request.model_inputs)):
+                names = request.model_inputs[k].get_names()
+                array = next(v for n, v in inputs.items() if n in names)
+                request.set_input_tensor(k, self._ov.Tensor(array, shared_memory=True))
             request.infer(share_outputs=True)
         # a copy: the request reuses its output buffer
         return np.array(chain[-1].get_output_tensor(0).data, dtype=np.float32)
