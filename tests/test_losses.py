@@ -280,3 +280,18 @@ def test_masked_source_and_target_pixels_are_ignored():
     changed = loss(garbage, torch.where(mask > 0, depth, 0.0), mask, ir, K, poses)
     for key in base:
         assert changed[key].item() == pytest.approx(base[key].item(), abs=1e-6), key
+
+
+def test_moving_pixels_out_of_the_overlap_does_not_pay():
+    """The scored pixels are where the sources land with the *input* depth: pushing a third
+    of the predicted depths far away (so their splats leave the other views) must cost, not
+    shrink the term to the easy pixels."""
+    depth, ir, K, poses = _rig()
+    mask = torch.ones_like(depth)
+    gone = depth.clone()
+    gone[..., :, : RIG_W // 3] = 50.0
+    fixed = SelfSupervisedLoss(depth=False, normal=False)
+    assert fixed(depth, depth, mask, ir, K, poses)["photometric"] < 0.5 * fixed(gone, depth, mask, ir, K, poses)["photometric"]  # fmt: skip
+    moving = SelfSupervisedLoss(depth=False, normal=False, visibility="prediction")
+    # where the prediction decides what is scored, the escape costs (almost) nothing
+    assert moving(gone, depth, mask, ir, K, poses)["photometric"] < 2 * moving(depth, depth, mask, ir, K, poses)["photometric"]  # fmt: skip

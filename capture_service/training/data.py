@@ -114,13 +114,30 @@ class WorldPool:
         return _batch(depth, truth, ir, K, T)
 
 
-def world_batch(world: WorldSet) -> Batch:
-    """Every view of one synchronised set, whole (self-supervised training)."""
+def world_batch(
+    world: WorldSet,
+    crop: tuple[int, int] | None = None,
+    rng: np.random.Generator | None = None,
+) -> Batch:
+    """Every view of one synchronised set (self-supervised training): whole, or the same
+    `crop` (H, W) window of every view, placed at random by `rng`, with the intrinsics moved
+    to match. The cameras look at one capture volume, so one window overlaps in all views;
+    full resolution keeps the noise what the sensor makes, which half-size images would not."""
     v = world.views
-    return _batch(
-        [x.depth for x in v], [x.truth for x in v], [x.ir for x in v],
-        [x.intrinsics.matrix() for x in v], [x.T_rig_camera for x in v],
-    )  # fmt: skip
+    depth, truth, ir = [x.depth for x in v], [x.truth for x in v], [x.ir for x in v]
+    K = [x.intrinsics.matrix() for x in v]
+    if crop is not None:
+        h, w = depth[0].shape
+        ch, cw = min(crop[0], h), min(crop[1], w)
+        r = rng if rng is not None else np.random.default_rng()
+        y, x = int(r.integers(0, h - ch + 1)), int(r.integers(0, w - cw + 1))
+        depth = [d[y : y + ch, x : x + cw] for d in depth]
+        truth = [t[y : y + ch, x : x + cw] for t in truth]
+        ir = [i[y : y + ch, x : x + cw] for i in ir]
+        for k in K:
+            k[0, 2] -= x
+            k[1, 2] -= y
+    return _batch(depth, truth, ir, K, [x.T_rig_camera for x in v])
 
 
 def _batch(

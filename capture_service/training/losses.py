@@ -245,6 +245,11 @@ class SelfSupervisedLoss:
     # contributes about exp(-2 z / d_max) cos²θ ≈ 0.1-0.5, times its bilinear share
     min_confidence: float = 1e-3
     surface: Literal["smoothness", "reference"] = "smoothness"
+    # which pixels the photometric term scores: where the sources land when splatted with the
+    # *input* depth (fixed, without gradient), or where they land with the prediction. With
+    # "prediction" the network can lower the term by moving hard pixels out of the overlap:
+    # measured on the mock rig, the depth drifted 10 cm from the input within 25 steps.
+    visibility: Literal["input", "prediction"] = "input"
 
     def __call__(
         self,
@@ -274,7 +279,7 @@ class SelfSupervisedLoss:
         out: dict[str, Tensor] = {}
         total = pred_depth.new_zeros(())
         if self.photometric:
-            out["photometric"] = self._photometric(pred_depth, mask, ir, K, cam_to_rig)
+            out["photometric"] = self._photometric(pred_depth, input_depth, mask, ir, K, cam_to_rig)  # fmt: skip
             total = total + self.w_photometric * out["photometric"]
         if self.depth:
             out["depth"] = berhu(pred_depth, input_depth, mask)
@@ -289,7 +294,13 @@ class SelfSupervisedLoss:
         return out
 
     def _photometric(
-        self, pred_depth: Tensor, mask: Tensor, ir: Tensor, K: Tensor, cam_to_rig: Tensor
+        self,
+        pred_depth: Tensor,
+        input_depth: Tensor,
+        mask: Tensor,
+        ir: Tensor,
+        K: Tensor,
+        cam_to_rig: Tensor,
     ) -> Tensor:
         views = pred_depth.shape[0]
         if views < 2:
@@ -315,7 +326,16 @@ class SelfSupervisedLoss:
         accum = ir.new_zeros(views, ir.shape[1], h, w).index_add(0, tgt, accum)
         weight_sum = ir.new_zeros(views, 1, h, w).index_add(0, tgt, weight_sum)
         warped = normalise(accum, weight_sum, self.min_confidence)  # (V, C, H, W)
-        photo_mask = mask * (weight_sum > self.min_confidence)
+        if self.visibility == "input":
+            with torch.no_grad():
+                _, ref_weight = forward_splat(
+                    ir[src], input_depth[src], mask[src], K[src], K[tgt], T_tgt_src, (h, w),
+                    sigma_depth=self.depth_max / 2, fov_power=self.fov_power,
+                )  # fmt: skip
+                landed = ir.new_zeros(views, 1, h, w).index_add(0, tgt, ref_weight)
+        else:
+            landed = weight_sum
+        photo_mask = mask * (landed > self.min_confidence)
         per_target = [
             photometric_loss(
                 warped[t : t + 1],

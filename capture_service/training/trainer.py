@@ -48,8 +48,9 @@ class TrainSettings:
     steps: int = 20_000  # the run's total, across resumes
     batch: int = 4
     crop: int = 160  # supervised: square crops of 640x360 views
-    ssl_width: int = 320  # self-supervised: whole sets at this resolution
-    ssl_height: int = 180
+    ssl_width: int = 640  # self-supervised: sets rendered at this resolution
+    ssl_height: int = 360
+    ssl_crop: tuple[int, int] | None = (256, 448)  # (H, W): one window of every view
     lr: float = 3e-4
     ndf: int = 8
     threads: int = 2
@@ -190,7 +191,8 @@ def _describe_data(s: TrainSettings) -> str:
     if s.mode == "supervised":
         how = f"random {s.crop}x{s.crop} crops of 640x360 views, against the clean depth"
     else:
-        how = f"whole 4-camera sets at {s.ssl_width}x{s.ssl_height}; clean depth unused"
+        window = f"one {s.ssl_crop[1]}x{s.ssl_crop[0]} window of " if s.ssl_crop else "whole "
+        how = f"{window}4-camera sets at {s.ssl_width}x{s.ssl_height}; clean depth unused"
     return (
         f"procedural worlds {list(TRAIN_FAMILIES)}, noise {list(TRAIN_NOISE)} (D415 model, "
         f"parameters drawn per sample), {how}"
@@ -223,6 +225,8 @@ def train(
         saved = state["settings"]
         saved["terms"] = tuple(saved.get("terms", ()))
         saved["validation_crop"] = tuple(saved.get("validation_crop", (256, 320)))
+        if saved.get("ssl_crop") is not None:
+            saved["ssl_crop"] = tuple(saved["ssl_crop"])
         s = replace(TrainSettings(**saved), steps=s.steps, threads=s.threads,
                     checkpoint_every_s=s.checkpoint_every_s)  # fmt: skip
         model = DenoiserNet(s.ndf, s.form)
@@ -266,7 +270,7 @@ def train(
         loss_fn = _self_supervised(s.terms)
 
         def next_batch() -> Batch:
-            return world_batch(pool.draw())
+            return world_batch(pool.draw(), s.ssl_crop, rng)
 
     if state is not None:
         opt.load_state_dict(state["optimizer"])
