@@ -35,6 +35,7 @@ def test_a_run_writes_its_checkpoint_curve_and_history(tmp_path, caplog):
     assert "procedural worlds" in run["data"]
     curve = json.loads((tmp_path / "run.curve.json").read_text())
     assert [c["step"] for c in curve] == [0, 3, 6]
+    assert [c["step"] for c in run["curve"]] == [0, 3, 6]  # the history keeps it too
     assert all(c["raw_mae_mm"] > 0 and np.isfinite(c["val_mae_mm"]) for c in curve)
     png = cv2.imread(str(tmp_path / "run.curve.png"))
     assert png is not None and png.shape[2] == 3

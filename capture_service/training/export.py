@@ -99,7 +99,7 @@ def export_onnx(
             else "inside the graph: depth divided by the image's mean valid depth"
         ),
         "depth_clip_m": ckpt["depth_clip_m"],
-        "training": ckpt["training"],
+        "training": _with_curve(ckpt),
         "metrics": metrics or {},
         "onnx": {
             "file": out.name,
@@ -116,6 +116,18 @@ def export_onnx(
     }
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     return card
+
+
+def _with_curve(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """The training history, its last run carrying the checkpoint's learning curve (runs
+    saved before runs kept their own curve have it only at the checkpoint's top level)."""
+    training = dict(ckpt["training"])
+    runs = [dict(r) for r in training.get("runs", [])]
+    if runs and "curve" not in runs[-1] and "curve" in ckpt:
+        runs[-1]["curve"] = ckpt["curve"]
+    if runs:
+        training["runs"] = runs
+    return training
 
 
 def _from_onnx(path: Path) -> tuple[DenoiserNet, dict[str, Any]]:

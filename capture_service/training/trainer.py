@@ -242,7 +242,9 @@ def train(
             if model.form != s.form:
                 raise UserError(f"{s.init} is a {model.form!r} network; pass --form {model.form}")
             previous = init_ckpt["training"]
-            history = {"runs": list(previous.get("runs", [previous]))}
+            history = {"runs": [dict(r) for r in previous.get("runs", [previous])]}
+            if "curve" in init_ckpt and "curve" not in history["runs"][-1]:
+                history["runs"][-1]["curve"] = init_ckpt["curve"]
         else:
             model = DenoiserNet(s.ndf, s.form)
         history["runs"].append({
@@ -287,7 +289,10 @@ def train(
         curve = state["curve"]
     validate = Validation(s.validation_crop)
     progress = Progress(s.steps, step)
-    session = {"from_step": step, "machine": _machine(), "started": time.strftime("%Y-%m-%d %H:%M")}
+    session = {
+        "from_step": step, "machine": _machine(), "started": time.strftime("%Y-%m-%d %H:%M"),
+        "command": shlex.join(["capture-service", *sys.argv[1:]]),
+    }  # fmt: skip
     run["sessions"].append(session)
     session_start = time.perf_counter()
     wall_before = float(run["wall_time_s"])
@@ -300,7 +305,7 @@ def train(
     def save() -> None:
         wall = time.perf_counter() - session_start
         session.update(to_step=step, wall_time_s=round(wall, 1))
-        run.update(steps=step, wall_time_s=round(wall_before + wall, 1))
+        run.update(steps=step, wall_time_s=round(wall_before + wall, 1), curve=curve)
         history["total_steps"] = sum(int(r["steps"]) for r in history["runs"])
         history["total_wall_time_s"] = round(sum(float(r["wall_time_s"]) for r in history["runs"]), 1)  # fmt: skip
         _atomic_save({
