@@ -85,12 +85,16 @@ class WorldPool:
         self._draws = int(str(state["draws"]))
         self._next_seed = int(str(state["next_seed"]))
 
-    def draw(self) -> WorldSet:
-        """One world of the pool with a fresh draw of sensor noise, every camera."""
+    def draw(self, one_view: bool = False) -> WorldSet:
+        """One world of the pool with a fresh draw of sensor noise: every camera, or one
+        camera at random (the sensor model costs a few ms a view)."""
         self._draws += 1
         if self._draws % self.refresh_every == 0:
             self._pool[int(self.rng.integers(len(self._pool)))] = self._render()
         family, seed, clean = self._pool[int(self.rng.integers(len(self._pool)))]
+        if one_view:
+            k = int(self.rng.integers(len(clean)))
+            clean = clean[k : k + 1]
         noise = self.noise[int(self.rng.integers(len(self.noise)))]
         return self.renderer.noisy(clean, noise, self.rng, family, seed)
 
@@ -98,8 +102,7 @@ class WorldPool:
         """`batch` random square crops of random views (supervised training)."""
         depth, truth, ir, K, T = [], [], [], [], []
         for _ in range(batch):
-            world = self.draw()
-            view = world.views[int(self.rng.integers(len(world.views)))]
+            (view,) = self.draw(one_view=True).views
             h, w = view.depth.shape
             y = int(self.rng.integers(0, h - crop + 1))
             x = int(self.rng.integers(0, w - crop + 1))

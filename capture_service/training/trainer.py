@@ -262,7 +262,8 @@ def train(
     curve: list[dict[str, float]] = []
     run = history["runs"][-1]
     if s.mode == "supervised":
-        pool = WorldPool(rng)
+        # a new world every fourth step (four crops a step): rendering one costs a step's time
+        pool = WorldPool(rng, refresh_every=16)
         loss_fn: Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]] = supervised_loss
 
         def next_batch() -> Batch:
