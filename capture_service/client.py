@@ -157,7 +157,10 @@ class CaptureClient:
         self._streams: list[Stream] = []
 
     def subscribe(self, key: str | None = None, buffer: int = 8) -> Stream:
-        """Subscribe to a key expression (default: everything of every rig)."""
+        """Subscribe to a key expression (default: everything of every rig), keeping at
+        most `buffer` (>= 1) messages for a slow reader."""
+        if buffer < 1:
+            raise ValueError(f"buffer must be at least 1 (got {buffer}): it is how many messages wait for a slow reader")  # fmt: skip
         stream = Stream(self.session, key or f"{self.prefix}/**", buffer)
         self._streams.append(stream)
         return stream

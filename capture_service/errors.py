@@ -11,3 +11,7 @@ class ConfigError(UserError):
 
 class DeviceError(UserError):
     """A camera that cannot be found or opened."""
+
+
+class ModelError(UserError):
+    """A denoiser model file or model card that cannot be used."""

@@ -151,6 +151,14 @@ def test_slow_consumer_drops_oldest_and_never_blocks_the_publisher(rig_session):
         assert publish_s < 5.0  # nothing waited for the consumer
 
 
+def test_a_subscription_keeps_at_least_one_message(rig_session):
+    _, port = rig_session
+    with CaptureClient(connect=[endpoint(port)]) as client:
+        for bad in (0, -3):
+            with pytest.raises(ValueError, match="at least 1"):
+                client.subscribe("capture/test/a/depth/raw", buffer=bad)
+
+
 def test_client_rejects_a_corrupt_image_message(rig_session):
     pub, port = rig_session
     with CaptureClient(connect=[endpoint(port)]) as client:

@@ -27,7 +27,7 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from capture_service.denoise.runtime import ModelError
+from capture_service.errors import ModelError
 
 log = logging.getLogger(__name__)
 

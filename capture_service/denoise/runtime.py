@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 import onnxruntime as ort
 
-from capture_service.errors import UserError
+from capture_service.errors import ModelError
 from capture_service.frames import check_z16
 from capture_service.priority import lower_this_thread
 
@@ -43,10 +43,6 @@ PROVIDERS = {
     "openvino": "OpenVINOExecutionProvider",
     "cpu": "CPUExecutionProvider",
 }
-
-
-class ModelError(UserError):
-    """A model file or card that cannot be used."""
 
 
 @dataclass(frozen=True)
