@@ -12,7 +12,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from capture_service.cli import main  # noqa: E402
-from capture_service.denoise.runtime import Denoiser, ModelError, choose_providers  # noqa: E402
+from capture_service.denoise.runtime import Denoiser, choose_providers  # noqa: E402
+from capture_service.errors import ModelError  # noqa: E402
 from capture_service.training.export import save_checkpoint  # noqa: E402
 from capture_service.training.network import DenoiserNet  # noqa: E402
 

@@ -20,7 +20,8 @@ from capture_service.denoise.openvino_engine import (  # noqa: E402
     _output_layer_inputs,
     _Program,
 )
-from capture_service.denoise.runtime import Denoiser, ModelError  # noqa: E402
+from capture_service.denoise.runtime import Denoiser  # noqa: E402
+from capture_service.errors import ModelError  # noqa: E402
 
 REAL_FRAME = SHARED_DATA / "d415_real" / "0_M11_depth_0.png"
 HAS_BF16 = "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
