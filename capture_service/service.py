@@ -12,9 +12,8 @@ from typing import Any
 
 from capture_service import __version__
 from capture_service.config import ServiceConfig, dump_config
-from capture_service.denoise.baselines import BilateralDenoiser
-from capture_service.denoise.runtime import Denoiser
-from capture_service.denoise.stage import WORKER_NICE, DenoiseStage, DepthDenoiser
+from capture_service.denoise.factory import build_denoiser
+from capture_service.denoise.stage import DenoiseStage
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
@@ -106,28 +105,8 @@ class CaptureService:
 
     def start(self) -> None:
         sources = create_sources(self.config, self._devices)
-        denoiser: DepthDenoiser | None = None
-        dcfg = self.config.denoiser
-        if dcfg.enabled and dcfg.kind == "bilateral":
-            denoiser = BilateralDenoiser()
-        elif dcfg.enabled and dcfg.kind == "realsense":
-            from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser
-
-            denoiser = RealSenseFilterDenoiser()
-        elif dcfg.enabled and dcfg.model is not None:
-            cam = self.config.cameras[0]
-            denoiser = Denoiser(
-                dcfg.model,
-                engine=dcfg.engine,
-                precision=dcfg.precision,
-                providers=dcfg.providers,
-                # one thread per worker by default, and the engine's threads run niced like the
-                # workers: capture keeps its rate, denoising takes what CPU is left
-                threads=dcfg.threads or 1,
-                streams=dcfg.workers,
-                nice=WORKER_NICE,
-                warmup_shape=(cam.height, cam.width),
-            )
+        cam = self.config.cameras[0]
+        denoiser = build_denoiser(self.config.denoiser, (cam.height, cam.width))
         if self.rerun_spec.mode != "none":
             self._start_viewer(sources, denoised=denoiser is not None)
         for warning in exposure_warnings(self._zenoh_conf):
