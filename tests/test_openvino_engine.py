@@ -89,10 +89,12 @@ def test_concurrent_callers_each_get_their_own_answer(fp32):
 
 
 @pytest.mark.skipif(not HAS_BF16, reason="this CPU has no bf16 arithmetic")
-def test_bf16_is_close_to_fp32_and_says_what_it_is(reference):
+def test_bf16_is_close_to_fp32_and_says_what_it_is(reference, caplog):
+    # the shipped (filtered) model runs all in bf16: its tail would read the inputs again
     bf16 = Denoiser(DEFAULT_MODEL, engine="openvino", precision="bf16", threads=2)
     assert bf16.precision == "bf16"
-    assert bf16.providers == ["OpenVINO CPU (bf16, output layer fp32)"]
+    assert bf16.providers == ["OpenVINO CPU (bf16)"]
+    assert "cannot be cut out" in caplog.text
     assert bf16.model_id == reference.model_id + "+bf16"
     depth_mm = (real_frame_m() * 1000).astype(np.uint16)
     ref, out = reference.denoise(depth_mm, 0.001), bf16.denoise(depth_mm, 0.001)
@@ -102,25 +104,30 @@ def test_bf16_is_close_to_fp32_and_says_what_it_is(reference):
     # bf16 keeps 8 bits of mantissa: millimetres, not centimetres, and not nothing
     assert 0 < deviation.mean() < 10
 
-    # the output layer in fp32 is what keeps it that close: all of it in bf16 strays further
-    engine = bf16._engine
-    whole = engine._compile(engine.fixed((1, 1, 360, 640)), "bf16").create_infer_request()
-    metres = real_frame_m()[None, None]
-    mask = (metres > 0).astype(np.float32)
-    clipped = np.clip(metres, *bf16.card.depth_clip_m) * mask
-    split_out = engine.run(clipped, mask)
-    whole_out = whole.infer({"depth": clipped, "mask": mask})[0]
-    exact = reference._engine.run(clipped, mask)
-    on = mask > 0
-    split_dev = np.abs(split_out - exact)[on].mean()
-    whole_dev = np.abs(whole_out - exact)[on].mean()
-    # 3.6 against 5.0 mm on this frame with AMX (0.73); other bf16 kernels round differently
-    assert split_dev < 0.9 * whole_dev, (split_dev, whole_dev)
+
+@pytest.fixture(scope="module")
+def direct_model(tmp_path_factory):
+    """A model of the paper's direct form, whose output layer can be cut out."""
+    torch = pytest.importorskip("torch")
+    from capture_service.training.export import export_onnx, save_checkpoint
+    from capture_service.training.network import DenoiserNet
+
+    torch.manual_seed(0)
+    net = DenoiserNet(ndf=8, form="direct").eval()
+    metres = torch.from_numpy(real_frame_m())[None, None]
+    with torch.no_grad():  # answers in metres, like a trained model
+        peak = net(metres, (metres > 0).float()).abs().max()
+        net.net.dec1_1.conv.weight.mul_(3.0 / peak)
+    # (untrained, it says nothing about bf16's accuracy: only the cut's mechanics are tested)
+    folder = tmp_path_factory.mktemp("direct")
+    save_checkpoint(net, folder / "direct.pt", depth_clip_m=(0.3, 10.0))
+    export_onnx(folder / "direct.pt", folder / "direct.onnx")
+    return folder / "direct.onnx"
 
 
-def test_the_cut_model_chained_computes_what_the_whole_one_does():
+def test_the_cut_model_chained_computes_what_the_whole_one_does(direct_model):
     # in fp32 on any CPU: the cut, the chaining of head into tail, and their order
-    engine = OpenVinoEngine(DEFAULT_MODEL, "fp32", threads=2, streams=1)
+    engine = OpenVinoEngine(direct_model, "fp32", threads=2, streams=1)
     model = engine.fixed((1, 1, 96, 160))
     split = engine._split(model)
     assert split is not None
@@ -130,11 +137,17 @@ def test_the_cut_model_chained_computes_what_the_whole_one_does():
     whole = engine._compile(model, "fp32").create_infer_request()
     for seed in (0, 1):  # twice: the chain's shared tensors must carry the new frame through
         depth = sparse_depth((1, 1, 96, 160), seed)
-        feeds = {"depth": depth, "mask": (depth > 0).astype(np.float32)}
-        chain[0].infer(feeds)
-        chain[1].infer()
-        expected = whole.infer(feeds)[0]
-        assert np.abs(chain[1].get_output_tensor(0).data - expected).max() < 1e-6
+        mask = (depth > 0).astype(np.float32)
+        out = np.array(engine.infer(chain, depth, mask))
+        expected = whole.infer({"depth": depth, "mask": mask})[0]
+        assert np.abs(out - expected).max() < 1e-6
+
+
+def test_a_filtered_model_is_not_cut():
+    """Its tail would compute the filter again from the inputs, in fp32: another filter than
+    the bf16 head saw."""
+    engine = OpenVinoEngine(DEFAULT_MODEL, "fp32", threads=2, streams=1)
+    assert engine._split(engine.fixed((1, 1, 96, 160))) is None
 
 
 def test_a_model_without_the_networks_output_layer_runs_whole(tmp_path, caplog):
@@ -168,12 +181,12 @@ def test_bf16_without_the_openvino_engine_is_refused():
     with pytest.raises(ModelError, match="unknown engine"):
         Denoiser(DEFAULT_MODEL, engine="tensorflow")
     with pytest.raises(ValueError, match=r"bf16 needs denoiser\.engine openvino"):
-        DenoiserConfig(enabled=True, model=DEFAULT_MODEL, precision="bf16")
+        DenoiserConfig(enabled=True, model=DEFAULT_MODEL, engine="onnxruntime", precision="bf16")
 
 
 def test_a_missing_openvino_package_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "openvino", None)  # what `import openvino` sees uninstalled
-    with pytest.raises(ModelError, match=r"pip install 'capture-service\[openvino\]'"):
+    with pytest.raises(ModelError, match=r"pip install 'capture-service\[openvino\]' puts it back"):
         Denoiser(DEFAULT_MODEL, engine="openvino")
 
 

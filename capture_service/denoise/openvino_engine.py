@@ -11,6 +11,9 @@ bf16's 8-bit mantissa in that last convolution alone costs about 1.5 mm of held-
 (18.1 against 15.6 mm in fp32; 16.6 with the output layer in fp32), for 2–5 ms. OpenVINO
 has no per-layer precision that its Python API can set, so the model is cut in two: a bf16
 head up to the output layer's inputs and an fp32 tail, chained through shared tensors.
+(Those figures are of the earlier, direct-form model.) A model whose tail would read the
+model inputs again, like the filtered form's, is not cut: its tail would correct an fp32
+filter that differs from the bf16 one its head saw, which measured worse than all in bf16.
 """
 
 from __future__ import annotations
@@ -44,8 +47,8 @@ def _import_openvino() -> Any:
         import openvino.passes
     except ImportError:
         raise ModelError(
-            "engine openvino needs the openvino package: "
-            "pip install 'capture-service[openvino]' (or choose engine onnxruntime)"
+            "engine openvino needs the openvino package, a dependency of capture-service: "
+            "pip install 'capture-service[openvino]' puts it back (or choose engine onnxruntime)"
         ) from None
     return openvino
 
@@ -119,7 +122,7 @@ class _Program:
         """A fresh chain of infer requests, each part reading its predecessor's outputs."""
         chain = [part.create_infer_request() for part in self.parts]
         for before, after in itertools.pairwise(chain):
-            for k in range(len(before.model_outputs)):
+            for k in range(len(after.model_inputs)):
                 after.set_input_tensor(k, before.get_output_tensor(k))
         return chain
 
@@ -171,14 +174,13 @@ class OpenVinoEngine:
                 )
                 tensor.replace(param.output(0))
                 params.append(param)
-            # a tail may read the model's own inputs as well (the filtered form computes its
-            # filter again there, in fp32): they stay inputs of the tail
             reached = _reached(tail_src)
-            tail = ov.Model(
-                [r.output(0) for r in tail_src.get_results()],
-                params + [p for p in tail_src.get_parameters() if p.get_instance_id() in reached],
-                "tail",
-            )
+            if any(p.get_instance_id() in reached for p in tail_src.get_parameters()):
+                # the tail reads the model's inputs too (the filtered form's filter): in fp32
+                # there it corrects another filter than the one the bf16 head saw, which
+                # measured worse than all in bf16 (5.1 against 1.5 mm on the real frame)
+                return None
+            tail = ov.Model([r.output(0) for r in tail_src.get_results()], params, "tail")
         except RuntimeError:
             return None
         return head, tail
@@ -222,16 +224,14 @@ class OpenVinoEngine:
         chain = _recent(
             chains, shape, lambda: self._program_for(shape).requests(), self.SHAPES_KEPT
         )
-        # shared: no copies in or out of the requests but the last one below
-        inputs = {"depth": depth, "mask": mask}
-        chain[0].infer(inputs, share_inputs=True, share_outputs=True)
-        for before, request in itertools.pairwise(chain):
-            # a tail that reads the model's inputs too gets them by index: passing them by
-            # name to infer() rebinds every input, the chained ones included
-            for k in range(len(before.model_outputs), len(request.model_inputs)):
-                names = request.model_inputs[k].get_names()
-                array = next(v for n, v in inputs.items() if n in names)
-                request.set_input_tensor(k, self._ov.Tensor(array, shared_memory=True))
-            request.infer(share_outputs=True)
         # a copy: the request reuses its output buffer
-        return np.array(chain[-1].get_output_tensor(0).data, dtype=np.float32)
+        return np.array(self.infer(chain, depth, mask), dtype=np.float32)
+
+    def infer(self, chain: list[Any], depth: npt.NDArray[np.float32], mask: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:  # fmt: skip
+        """Run a chain of requests (`_Program.requests`) on one input; the last request's
+        output buffer, valid until the chain runs again."""
+        # shared: no copies in or out of the requests
+        chain[0].infer({"depth": depth, "mask": mask}, share_inputs=True, share_outputs=True)
+        for request in chain[1:]:
+            request.infer(share_outputs=True)
+        return chain[-1].get_output_tensor(0).data
