@@ -15,7 +15,7 @@ Also the fraction of the CPU's FP32 peak: 2 cores x 2 FMA x 16 lanes x 2 FLOP x 
 far each configuration's output lies from onnxruntime's (mean and max over valid pixels, mm):
 bf16 keeps 8 bits of mantissa, about 1 cm at 3 m.
 
-    python benchmarks/denoise.py --model models/mock_supervised.onnx \\
+    python benchmarks/denoise.py --model models/d415_filtered.onnx \\
         --out benchmarks/results/denoise.json
 
 (`--checkpoint` defaults to the model itself: the weights are read from the .onnx.)

@@ -33,7 +33,7 @@ from common import free_port, write_report  # noqa: E402
 
 from capture_service.client import CaptureClient, ImageMessage  # noqa: E402
 
-MODEL = ROOT / "models" / "mock_supervised.onnx"
+MODEL = ROOT / "models" / "d415_filtered.onnx"
 
 CONFIG = """
 rig: mock

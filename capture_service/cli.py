@@ -18,12 +18,13 @@ from types import FrameType
 from typing import Any
 
 from capture_service import __version__
+from capture_service.denoise import SHIPPED_MODEL
 from capture_service.errors import UserError
 
 log = logging.getLogger("capture_service")
 
 # the model shipped in the source tree's models/ folder
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "mock_supervised.onnx"
+DEFAULT_MODEL = SHIPPED_MODEL
 
 
 def _add_zenoh_flags(p: argparse.ArgumentParser, listen_default: str) -> None:
@@ -81,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         metavar="MODEL.onnx",
         help=f"denoise with this model (default: {DEFAULT_MODEL.name} from models/)",
+    )
+    run.add_argument(
+        "--no-denoise", action="store_true", help="publish raw depth only (no depth/denoised)"
     )
     run.add_argument(
         "--rerun",
@@ -338,9 +342,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             log.info("running the %d attached RealSense cameras", len(config.cameras))
     if args.truth:
         config.mock.truth = True
+    if args.denoise is not None and args.no_denoise:
+        raise UserError("--denoise and --no-denoise contradict each other; pass one")
     if args.denoise is not None:
         config.denoiser.enabled, config.denoiser.kind = True, "onnx"
         config.denoiser.model = args.denoise
+    if args.no_denoise:
+        config.denoiser.enabled = False
     rerun = parse_spec(args.rerun) if args.rerun is not None else None
     service = CaptureService(
         config,

@@ -164,25 +164,31 @@ class MockRigConfig(_Model):
 
 
 class DenoiserConfig(_Model):
-    enabled: bool = Field(False, description="Denoise every set it can and publish depth/denoised.")
+    enabled: bool = Field(
+        True,
+        description="Denoise every set it can and publish depth/denoised (run --no-denoise "
+        "turns it off).",
+    )
     kind: Literal["onnx", "bilateral", "realsense"] = Field(
         "onnx",
         description="The network (onnx), OpenCV's bilateral filter, or librealsense's spatial + "
         "temporal filters (realsense).",
     )
     model: Path | None = Field(
-        None, description="The .onnx model (its .json model card beside it)."
+        None,
+        description="The .onnx model (its .json model card beside it); none: the shipped "
+        "models/d415_filtered.onnx.",
     )
     engine: Literal["onnxruntime", "openvino"] = Field(
-        "onnxruntime",
-        description="What runs the network: onnxruntime (the reference; GPU providers) or the "
-        "OpenVINO runtime (CPU only, faster there; the openvino extra).",
+        "openvino",
+        description="What runs the network: the OpenVINO runtime (CPU; the same output as "
+        "onnxruntime, faster there) or onnxruntime (the reference; GPU providers).",
     )
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
-        description="bf16 (engine openvino, on CPUs with AMX or AVX-512 BF16; the output "
-        "layer stays fp32) is about twice as fast as fp32 and moves depth by about 4 mm on "
-        "average. On other CPUs it runs fp32, with a warning.",
+        description="bf16 (engine openvino, on CPUs with AMX or AVX-512 BF16). For the "
+        "shipped model no faster than fp32 and less accurate (held-out MAE 9.8 -> 10.4 mm, "
+        "normal error 16.3 -> 19.3 degrees). On other CPUs it runs fp32, with a warning.",
     )
     providers: list[str] = Field(
         default_factory=lambda: ["cpu"],
@@ -196,8 +202,6 @@ class DenoiserConfig(_Model):
 
     @model_validator(mode="after")
     def _needs_model(self) -> DenoiserConfig:
-        if self.enabled and self.kind == "onnx" and self.model is None:
-            raise ValueError("denoiser.enabled with kind onnx needs denoiser.model (a .onnx file)")
         if self.precision == "bf16" and self.engine != "openvino":
             raise ValueError(
                 "denoiser.precision bf16 needs denoiser.engine openvino (onnxruntime has no "

@@ -11,7 +11,7 @@ mock:
 denoiser:
   enabled: true
   kind: onnx              # or bilateral, or realsense (librealsense's filters; no model)
-  model: ../models/mock_supervised.onnx
+  model: ../models/d415_filtered.onnx
   engine: onnxruntime     # or openvino: faster on CPUs (pip install -e '.[openvino]')
   precision: fp32         # or bf16 with engine openvino, on CPUs with AMX / AVX-512 BF16
   providers: [cpu]        # onnxruntime's; e.g. [tensorrt, cuda, cpu] on a GPU host

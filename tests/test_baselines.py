@@ -36,8 +36,14 @@ def test_denoiser_config_kinds():
         "cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true, kind: bilateral}\n"
     )
     assert ok.denoiser.kind == "bilateral"
-    with pytest.raises(ConfigError, match=r"needs denoiser\.model"):
-        parse_config("cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true}\n")
+    # denoising is on by default, with the shipped model on the OpenVINO engine
+    default = parse_config("cameras: [{name: a, serial: '1'}]\n").denoiser
+    assert default.enabled and default.kind == "onnx" and default.model is None
+    assert default.engine == "openvino" and default.precision == "fp32"
+    with pytest.raises(ConfigError, match=r"bf16 needs denoiser\.engine openvino"):
+        parse_config(
+            "cameras: [{name: a, serial: '1'}]\ndenoiser: {engine: onnxruntime, precision: bf16}\n"
+        )
 
 
 def test_realsense_filters_keep_holes_and_reduce_the_error_against_truth():
@@ -73,3 +79,18 @@ def test_realsense_filters_in_the_config():
         "cameras: [{name: a, serial: '1'}]\ndenoiser: {enabled: true, kind: realsense}\n"
     )
     assert ok.denoiser.kind == "realsense"
+
+
+def test_a_missing_shipped_model_means_no_denoising_not_a_crash(monkeypatch, tmp_path, caplog):
+    from capture_service.denoise import factory
+    from capture_service.errors import ModelError
+
+    monkeypatch.setattr(factory, "SHIPPED_MODEL", tmp_path / "absent.onnx")
+    config = parse_config("cameras: [{name: a, serial: '1'}]\n").denoiser
+    assert factory.build_denoiser(config, (360, 640)) is None
+    assert "no denoising" in caplog.text and "--no-denoise" in caplog.text
+    config.model = tmp_path / "absent.onnx"  # one named on purpose must be there
+    with pytest.raises(ModelError, match="model file not found"):
+        factory.build_denoiser(config, (360, 640))
+    config.enabled = False
+    assert factory.build_denoiser(config, (360, 640)) is None

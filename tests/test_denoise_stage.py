@@ -55,7 +55,7 @@ def test_a_slow_denoiser_skips_old_sets_and_never_queues(tiny_model):
 @pytest.mark.parametrize(
     "engine",
     [
-        "{}",
+        "{engine: onnxruntime}",
         # OpenVINO in bf16 with two workers: two streams of one thread each
         "{engine: openvino, precision: bf16, workers: 2}",
     ],
@@ -130,7 +130,9 @@ def test_stand_alone_worker_denoises_a_running_service(tiny_model, service_proce
         pytest.importorskip("openvino")
 
     service_port, worker_port = free_port(), free_port()
-    service = service_process("run", "--duration", "40", "--listen", endpoint(service_port))
+    service = service_process(
+        "run", "--duration", "40", "--listen", endpoint(service_port), "--no-denoise"
+    )  # the worker's output alone
     worker = service_process(
         "denoise", "--model", str(tiny_model), "--engine", engine,
         "--connect", endpoint(service_port),

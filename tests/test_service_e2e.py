@@ -117,7 +117,8 @@ def test_subscriber_receives_every_raw_frame_intact(service_process):
     # pixels are byte-equal to what the mock rig renders for that frame (same seed)
     rig = MockRig(default_mock_config())
     checked = 0
-    for (key, frame), image in sorted(collector.kept.items())[:24]:
+    kept = [(k, v) for k, v in sorted(collector.kept.items()) if "/denoised" not in k[0]]
+    for (key, frame), image in kept[:24]:
         cam = rig.cameras[int(key.split("/")[2][-1])]
         shot = cam.capture(frame)
         expected = shot.depth if key.endswith("/depth/raw") else shot.ir
@@ -189,3 +190,32 @@ def test_listen_command_prints_rates_of_a_running_service(service_process):
     assert all(r > 10 for r in rates)  # frames flow; exact rates belong to benchmarks
     assert "latency p50" in lines[-1]
     assert not any(line.startswith("capture/mock/cam0") for line in result.stdout.splitlines())
+
+
+@pytest.mark.parametrize("flags", [[], ["--no-denoise"]], ids=["default", "no-denoise"])
+def test_run_denoises_by_default_with_the_shipped_model(service_process, flags):
+    """With no flags the mock rig's depth is denoised by the shipped model on the OpenVINO
+    engine; --no-denoise publishes raw depth only. Raw keeps its full rate either way."""
+    client_port, service_port = free_port(), free_port()
+    with CaptureClient(listen=[endpoint(client_port)], connect=[]) as client:
+        collector = Collector(client, "capture/mock/**", keep_every=1000)
+        service = service_process(
+            "run", "--duration", "8", "--listen", endpoint(service_port),
+            "--connect", endpoint(client_port), *flags,
+        )  # fmt: skip
+        assert service.wait(60) == 0, service.output[-3000:]
+        time.sleep(0.3)
+        collector.stop()
+    denoised = [m for k, m, _ in collector.images if k.endswith("/depth/denoised")]
+    raw = defaultdict(int)
+    for k, m, _ in collector.images:
+        if k.endswith("/depth/raw"):
+            raw[m["camera"]] += 1
+    published = published_counts(service.output)
+    assert all(raw[c] >= 0.99 * published[c] for c in published)
+    status = [m.data for m in collector.json if m.key == "capture/mock/status"][-1]["denoiser"]
+    if flags:
+        assert not denoised and status == {"enabled": False}
+    else:
+        assert denoised and all(m["model"].startswith("d415_filtered@") for m in denoised)
+        assert status["providers"] == ["OpenVINO CPU (fp32)"]

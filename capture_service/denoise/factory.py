@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import logging
+
 from capture_service.config import DenoiserConfig
+from capture_service.denoise import SHIPPED_MODEL
 from capture_service.denoise.baselines import BilateralDenoiser
 from capture_service.denoise.runtime import Denoiser
 from capture_service.denoise.stage import WORKER_NICE, DepthDenoiser
+
+log = logging.getLogger(__name__)
 
 
 def build_denoiser(config: DenoiserConfig, frame_shape: tuple[int, int]) -> DepthDenoiser | None:
@@ -19,10 +24,19 @@ def build_denoiser(config: DenoiserConfig, frame_shape: tuple[int, int]) -> Dept
         from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser
 
         return RealSenseFilterDenoiser()
-    if config.model is None:
-        return None
+    model = config.model
+    if model is None:
+        if not SHIPPED_MODEL.is_file():
+            # denoising is on by default: an install without models/ still captures
+            log.warning(
+                "no denoising: the shipped model %s is not there (an install from a wheel does "
+                "not carry models/ yet); name one in denoiser.model, or pass --no-denoise",
+                SHIPPED_MODEL,
+            )
+            return None
+        model = SHIPPED_MODEL
     return Denoiser(
-        config.model,
+        model,
         engine=config.engine,
         precision=config.precision,
         providers=config.providers,
