@@ -1,5 +1,6 @@
-# The mock rig with the network denoising in the service, and the clean depth published for
-# comparison (depth/truth). Workers take the newest set and skip what they cannot keep up with.
+# The mock rig with the network denoising in the service (as by default), its settings spelled
+# out, and the clean depth published for comparison (depth/truth). Workers take the newest set
+# and skip what they cannot keep up with.
 rig: mock
 cameras:
   - {name: cam0, serial: MOCK00000000, sync_role: master}
@@ -12,8 +13,8 @@ denoiser:
   enabled: true
   kind: onnx              # or bilateral, or realsense (librealsense's filters; no model)
   model: ../models/d415_filtered.onnx
-  engine: onnxruntime     # or openvino: faster on CPUs (pip install -e '.[openvino]')
-  precision: fp32         # or bf16 with engine openvino, on CPUs with AMX / AVX-512 BF16
-  providers: [cpu]        # onnxruntime's; e.g. [tensorrt, cuda, cpu] on a GPU host
+  engine: openvino        # or onnxruntime: the reference, and GPU providers
+  precision: fp32         # bf16: no faster for this model, and less accurate
+  providers: [cpu]        # onnxruntime's: e.g. [tensorrt, cuda, cpu] on a GPU host
   threads: 1
   workers: 1
