@@ -184,6 +184,21 @@ def _ray(
     )
 
 
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def projected_dot(
+    tex: F32, tex_scale: float, px: float, py: float, pz: float
+) -> float:  # pragma: no cover - compiled
+    """The projector's dot intensity at a surface point (px, py, pz) relative to the projector
+    (`scene.dot_pattern`, one point at a time): 0 outside its field of view."""
+    n_tex = tex.shape[0]
+    if py > 0:
+        u = px * tex_scale / py + n_tex / 2
+        v = pz * tex_scale / py + n_tex / 2
+        if 0 <= u < n_tex and 0 <= v < n_tex:
+            return float(tex[int(v), int(u)])
+    return 0.0
+
+
 @numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
 def _cast(
     R: npt.NDArray[np.float64],
@@ -220,7 +235,6 @@ def _cast(
     obob = ob[0] * ob[0] + ob[1] * ob[1] + ob[2] * ob[2]
     r2 = radius * radius
     inv_r = 1.0 / radius
-    n_tex = tex.shape[0]
     # a tuple of scalars rather than array reads in the loops, so that nothing aliases the
     # outputs
     rot = (R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2])
@@ -286,12 +300,7 @@ def _cast(
             px = origin[0] + t * dx - projector[0]
             py = origin[1] + t * dy - projector[1]
             pz = origin[2] + t * dz - projector[2]
-            dots = 0.0
-            if py > 0:
-                u = px * tex_scale / py + n_tex / 2
-                v = pz * tex_scale / py + n_tex / 2
-                if 0 <= u < n_tex and 0 <= v < n_tex:
-                    dots = tex[int(v), int(u)]
+            dots = projected_dot(tex, tex_scale, px, py, pz)
             cos = min(1.0, cos_row[i])
             falloff = 1.0 / (1.0 + (t / EMITTER_RANGE_M) ** 2)
             light = IR_GAIN * (

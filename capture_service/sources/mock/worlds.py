@@ -30,7 +30,7 @@ import numpy.typing as npt
 from capture_service.calibration import RigCalibration, load_rig_calibration
 from capture_service.frames import Intrinsics
 from capture_service.sources.mock.d415 import PRESETS, D415DepthModel, Preset
-from capture_service.sources.mock.render import IR_GAIN, CameraRenderer
+from capture_service.sources.mock.render import IR_GAIN, CameraRenderer, projected_dot
 from capture_service.sources.mock.scene import _TEX, _TEX_SPAN, PROJECTOR_POS, Scene, _dot_texture
 
 F32 = npt.NDArray[np.float32]
@@ -500,7 +500,6 @@ def _cast_world(
     hit's depth (mm, 0 where none), its radiance under ambient light and its projected dots."""
     h, w = depth.shape
     n = table.shape[0]
-    n_tex = tex.shape[0]
     # per primitive: the camera origin in its frame, and a bounding sphere for a quick reject
     local_o = np.empty((n, 3))
     bound = np.empty(n)
@@ -614,12 +613,7 @@ def _cast_world(
             px = origin[0] + best_t * dw0 - projector[0]
             py = origin[1] + best_t * dw1 - projector[1]
             pz = origin[2] + best_t * dw2 - projector[2]
-            dots = 0.0
-            if py > 0:
-                u = px * tex_scale / py + n_tex / 2
-                v = pz * tex_scale / py + n_tex / 2
-                if 0 <= u < n_tex and 0 <= v < n_tex:
-                    dots = tex[int(v), int(u)]
+            dots = projected_dot(tex, tex_scale, px, py, pz)
             # Lambertian: the light's angles and distances, never the viewer's, so every
             # camera sees a surface point alike. The normal to the rig frame, unit length:
             q = best_p
