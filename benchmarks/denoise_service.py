@@ -49,12 +49,17 @@ denoiser: {denoiser}
 CASES = {
     "bilateral (OpenCV), 1 worker": "{enabled: true, kind: bilateral}",
     "librealsense spatial + temporal, 1 worker": "{enabled: true, kind: realsense}",
-    "network (onnxruntime CPU), 1 worker": f"{{enabled: true, kind: onnx, model: '{MODEL}'}}",
+    "network (onnxruntime CPU), 1 worker": (
+        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: onnxruntime}}"
+    ),
     "network (onnxruntime CPU), 2 workers": (
-        f"{{enabled: true, kind: onnx, model: '{MODEL}', workers: 2}}"
+        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: onnxruntime, workers: 2}}"
     ),
     "network (OpenVINO fp32), 1 worker": (
         f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino}}"
+    ),
+    "network (OpenVINO fp32, 2 threads), 1 worker": (
+        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino, threads: 2}}"
     ),
     "network (OpenVINO bf16), 1 worker": (
         f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino, precision: bf16}}"
@@ -153,9 +158,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--cases", help="only the cases whose names contain this text")
     args = ap.parse_args()
     results = {}
     for name, denoiser in CASES.items():
+        if args.cases and args.cases not in name:
+            continue
         print(f"{name} ...", file=sys.stderr, flush=True)
         results[name] = run_case(denoiser, args.seconds)
         print(json.dumps(results[name]), file=sys.stderr, flush=True)
