@@ -53,11 +53,16 @@ class WorldPool:
         height: int = 360,
         families: tuple[str, ...] = TRAIN_FAMILIES,
         noise: tuple[str, ...] = TRAIN_NOISE,
+        state: dict[str, object] | None = None,
     ) -> None:
+        """A pool of `size` fresh worlds, or the one `state` (from `state()`) describes."""
         self.rng = rng
         self.renderer = WorldRenderer(width, height)
         self.families, self.noise = families, noise
         self.refresh_every = refresh_every
+        if state is not None:
+            self.restore(state)
+            return
         self._next_seed = TRAIN_SEED_BASE + int(rng.integers(0, 1 << 30))
         self._pool = [self._render() for _ in range(size)]
         self._draws = 0

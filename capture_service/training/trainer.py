@@ -260,16 +260,20 @@ def train(
     rng = np.random.default_rng(s.seed)
     step = 0
     curve: list[dict[str, float]] = []
+    # the saved pool, rendered again (checkpoints from before pools were saved: a fresh one)
+    saved_pool = state.get("pool") if state is not None else None
     run = history["runs"][-1]
     if s.mode == "supervised":
         # a new world every fourth step (four crops a step): rendering one costs a step's time
-        pool = WorldPool(rng, refresh_every=16)
+        pool = WorldPool(rng, refresh_every=16, state=saved_pool)
         loss_fn: Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]] = supervised_loss
 
         def next_batch() -> Batch:
             return pool.crops(s.batch, s.crop)
     else:
-        pool = WorldPool(rng, width=s.ssl_width, height=s.ssl_height, refresh_every=2)
+        pool = WorldPool(
+            rng, width=s.ssl_width, height=s.ssl_height, refresh_every=2, state=saved_pool
+        )
         loss_fn = _self_supervised(s.terms)
 
         def next_batch() -> Batch:
@@ -282,8 +286,6 @@ def train(
         factor = _schedule(s.steps)(int(state["step"]))
         for group, base in zip(opt.param_groups, sched.base_lrs, strict=True):
             group["lr"] = base * factor
-        if "pool" in state:  # checkpoints from before the pool was saved: a fresh pool
-            pool.restore(state["pool"])
         rng.bit_generator.state = state["rng"]["numpy"]
         torch.set_rng_state(state["rng"]["torch"])
         step = int(state["step"])
