@@ -36,6 +36,7 @@ from capture_service.denoise.report import (
     write_report,
 )
 from capture_service.denoise.runtime import Denoiser
+from capture_service.denoise.stage import DepthDenoiser
 from capture_service.denoise.tuning import DEFAULT_GRIDS, tune_defaults
 from capture_service.errors import UserError
 from capture_service.frames import Intrinsics
@@ -233,38 +234,40 @@ def run(
     }
     results["overall"] = {m.name: _combined(synthetic, m.name) for m in methods}
     results["verdicts"] = {m.name: verdict(results, m.name) for m in models}
-    figure = _figure_frames(test, methods)
-    real = []
-    for path in real_frames:
-        depth, k = read_real_frame(path)
-        real.append(evaluate_real(path.name, depth, k, methods))
-        figure.append(FigureFrame(f"real D415: {path.name}", depth, None, _outputs(depth, methods, path.name)))  # fmt: skip
+    # one of each denoiser for the figure (models load in seconds); sequences keep their keys
+    shown = {m.name: m.make() for m in methods if m.make is not None}
+    try:
+        figure = _figure_frames(test, shown)
+        real = []
+        for path in real_frames:
+            depth, k = read_real_frame(path)
+            real.append(evaluate_real(path.name, depth, k, methods))
+            figure.append(FigureFrame(f"real D415: {path.name}", depth, None, _outputs(depth, shown, path.name)))  # fmt: skip
+    finally:
+        for d in shown.values():
+            close = getattr(d, "close", None)
+            if callable(close):
+                close()
     results["real"] = real
     results["meta"]["seconds"] = round(time.perf_counter() - started, 1)
     write_report(results, out_dir, stem, figure)
     return results
 
 
-def _outputs(depth: np.ndarray, methods: Sequence[Method], key: str) -> dict[str, np.ndarray]:
-    out = {}
-    for m in methods[1:]:
-        assert m.make is not None
-        d = m.make()
-        out[m.name] = d.denoise(depth, 0.001, key)
-        close = getattr(d, "close", None)
-        if callable(close):
-            close()
-    return out
+def _outputs(depth: np.ndarray, denoisers: Mapping[str, DepthDenoiser], key: str) -> dict[str, np.ndarray]:  # fmt: skip
+    return {name: d.denoise(depth, 0.001, key) for name, d in denoisers.items()}
 
 
-def _figure_frames(frames: Sequence[EvalFrame], methods: Sequence[Method]) -> list[FigureFrame]:
+def _figure_frames(frames: Sequence[EvalFrame], denoisers: Mapping[str, DepthDenoiser]) -> list[FigureFrame]:  # fmt: skip
     """The first camera's first frame of each family, under the first noise setting."""
     picked: dict[str, EvalFrame] = {}
     for f in frames:
         if f.noise == HELD_OUT_NOISE[0] and f.index == 0:
             picked.setdefault(f.family, f)
     return [
-        FigureFrame(f"{f.family} / {f.noise}", f.raw, f.truth, _outputs(f.raw, methods, f.sequence))
+        FigureFrame(
+            f"{f.family} / {f.noise}", f.raw, f.truth, _outputs(f.raw, denoisers, f.sequence)
+        )
         for f in picked.values()
     ]
 
