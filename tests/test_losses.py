@@ -4,13 +4,12 @@ combined multi-view loss on a synthetic three-camera scene."""
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_splatting import intrinsics, look_pose, render_plane  # noqa: E402
+from test_splatting import _one_thread, intrinsics, look_pose, render_plane  # noqa: E402, F401
 
 from capture_service.training.losses import (  # noqa: E402
     SSIM_C1,
@@ -26,15 +25,6 @@ from capture_service.training.losses import (  # noqa: E402
 )
 
 H, W = 24, 32
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _images(c: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
