@@ -226,6 +226,22 @@ def test_true_depth_explains_the_other_views_better_than_noisy_depth():
     assert truth["photometric"] < shifted["photometric"]
 
 
+def test_the_loss_stays_float32_under_bf16_autocast():
+    # training runs the network under bf16 autocast; the splatting geometry must not follow
+    depth, ir, K, poses = _rig()
+    mask = torch.ones_like(depth)
+    pred = depth + 0.02 * torch.randn_like(depth)
+    loss = SelfSupervisedLoss()
+    fp32 = loss(pred, depth, mask, ir, K, poses)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = loss(pred.bfloat16(), depth, mask, ir, K, poses)
+    bf16_pred = pred.bfloat16().float()  # the only rounding allowed: the network's output
+    expected = loss(bf16_pred, depth, mask, ir, K, poses)
+    for term in fp32:
+        assert mixed[term].dtype == torch.float32
+        assert mixed[term].item() == pytest.approx(expected[term].item(), rel=1e-5), term
+
+
 def test_terms_combine_with_the_papers_weights_and_can_be_disabled():
     depth, ir, K, poses = _rig()
     mask = torch.ones_like(depth)

@@ -276,6 +276,24 @@ class SelfSupervisedLoss:
         """
         if not (self.photometric or self.depth or self.normal):
             raise ValueError("SelfSupervisedLoss needs at least one enabled term")
+        # The geometry must stay float32 under a caller's bf16 autocast: bfloat16 keeps 8
+        # significant bits, so a pixel coordinate near 300 lands up to 2 px off and the
+        # photometric term of the true depth triples (measured: 0.061 -> 0.219).
+        with torch.autocast(device_type=pred_depth.device.type, enabled=False):
+            pred_depth, input_depth, mask, ir, K, cam_to_rig = (
+                t.float() for t in (pred_depth, input_depth, mask, ir, K, cam_to_rig)
+            )
+            return self._terms(pred_depth, input_depth, mask, ir, K, cam_to_rig)
+
+    def _terms(
+        self,
+        pred_depth: Tensor,
+        input_depth: Tensor,
+        mask: Tensor,
+        ir: Tensor,
+        K: Tensor,
+        cam_to_rig: Tensor,
+    ) -> dict[str, Tensor]:
         out: dict[str, Tensor] = {}
         total = pred_depth.new_zeros(())
         if self.photometric:
