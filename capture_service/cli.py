@@ -23,7 +23,7 @@ from capture_service.errors import UserError
 
 log = logging.getLogger("capture_service")
 
-# the model shipped in the source tree's models/ folder
+# the model that ships with the project (models/, carried in the wheel)
 DEFAULT_MODEL = SHIPPED_MODEL
 
 
@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
         const=DEFAULT_MODEL,
         type=Path,
         metavar="MODEL.onnx",
-        help=f"denoise with this model (default: {DEFAULT_MODEL.name} from models/)",
+        help=f"denoise with this model (default: the shipped {DEFAULT_MODEL.name})",
     )
     run.add_argument(
         "--no-denoise", action="store_true", help="publish raw depth only (no depth/denoised)"
@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=DEFAULT_MODEL,
         metavar="FILE.onnx",
-        help="the model (default: the one shipped in models/)",
+        help=f"the model (default: the shipped {DEFAULT_MODEL.name})",
     )
     _add_engine_flags(denoise)
     denoise.add_argument(

@@ -177,7 +177,7 @@ class DenoiserConfig(_Model):
     model: Path | None = Field(
         None,
         description="The .onnx model (its .json model card beside it); none: the shipped "
-        "models/d415_filtered.onnx.",
+        "d415_filtered.onnx (models/ of the source tree, carried in the wheel).",
     )
     engine: Literal["onnxruntime", "openvino"] = Field(
         "openvino",

@@ -3,6 +3,16 @@ filters. Never imports torch."""
 
 from pathlib import Path
 
+
+def _models_dir() -> Path:
+    """Where the shipped models are: inside the package when installed from a wheel
+    (`capture_service/models`), else `models/` at the top of the source tree."""
+    package = Path(__file__).resolve().parents[1]
+    installed = package / "models"
+    return installed if installed.is_dir() else package.parent / "models"
+
+
+MODELS_DIR = _models_dir()
 # the model that ships with the project: what the service denoises with when a config names
-# none (models/ of the checkout; see its model card)
-SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "models" / "d415_filtered.onnx"
+# none (see its model card beside it)
+SHIPPED_MODEL = MODELS_DIR / "d415_filtered.onnx"

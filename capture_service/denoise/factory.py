@@ -27,10 +27,11 @@ def build_denoiser(config: DenoiserConfig, frame_shape: tuple[int, int]) -> Dept
     model = config.model
     if model is None:
         if not SHIPPED_MODEL.is_file():
-            # denoising is on by default: an install without models/ still captures
+            # denoising is on by default: an install that lost its model still captures
             log.warning(
-                "no denoising: the shipped model %s is not there (an install from a wheel does "
-                "not carry models/ yet); name one in denoiser.model, or pass --no-denoise",
+                "no denoising: the shipped model %s is missing (an incomplete install: "
+                "reinstall capture-service); name a model in denoiser.model, or pass "
+                "--no-denoise",
                 SHIPPED_MODEL,
             )
             return None

@@ -1,0 +1,84 @@
+"""A plain (non-editable) install: the wheel carries every package, the shipped model and the
+built-in rig, and the service runs from it in an empty directory."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+import pytest
+from conftest import endpoint, free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _listed_packages() -> list[str]:
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    return sorted(config["packages"])
+
+
+def test_every_package_of_the_tree_is_in_the_wheels_list():
+    # the list is by hand (one package is mapped from models/): a new package must be on it
+    tree = sorted(
+        ".".join(p.parent.relative_to(ROOT).parts)
+        for p in (ROOT / "capture_service").rglob("__init__.py")
+    )
+    assert sorted(set(_listed_packages()) - {"capture_service.models"}) == tree
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
+         "--wheel-dir", str(out), str(ROOT)],
+        check=True, capture_output=True, timeout=300,
+    )  # fmt: skip
+    (built,) = out.glob("capture_service-*.whl")
+    return built
+
+
+def test_the_wheel_carries_the_shipped_model_its_card_and_the_rig(wheel: Path):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for model in (ROOT / "models").iterdir():
+        assert f"capture_service/models/{model.name}" in names
+    assert "capture_service/calibration/h_frame_4x_d415.yaml" in names
+    for package in _listed_packages():
+        if package != "capture_service.models":
+            assert package.replace(".", "/") + "/__init__.py" in names
+
+
+def test_the_service_runs_from_a_wheel_install_in_an_empty_directory(wheel: Path, tmp_path: Path):
+    site = tmp_path / "site"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-index",
+         "--target", str(site), str(wheel)],
+        check=True, capture_output=True, timeout=300,
+    )  # fmt: skip
+    empty = tmp_path / "elsewhere"
+    empty.mkdir()
+    # the scratch install comes first on the path; the dependencies come from this venv
+    env = dict(os.environ, PYTHONPATH=str(site), PYTHONUNBUFFERED="1")
+    where = subprocess.run(
+        [sys.executable, "-c",
+         "import capture_service.denoise as d; print(d.__file__); print(d.SHIPPED_MODEL)"],
+        cwd=empty, env=env, check=True, capture_output=True, text=True, timeout=60,
+    ).stdout.split()  # fmt: skip
+    assert all(Path(p).is_relative_to(site) for p in where), where
+    assert Path(where[1]).is_file()
+
+    result = subprocess.run(
+        [sys.executable, "-m", "capture_service", "run", "--duration", "3",
+         "--listen", endpoint(free_port())],
+        cwd=empty, env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output[-3000:]
+    assert "denoiser d415_filtered@" in output and "no denoising" not in output
+    assert "rig mock, 4 cameras" in output
+    assert "Traceback" not in output
+    assert not any(empty.iterdir())  # nothing written where it ran
