@@ -401,7 +401,9 @@ def cmd_listen(args: argparse.Namespace) -> int:
                     last_frame[msg.key] = frame
             now = time.monotonic()
             if now - last >= args.interval:
-                _print_report(counts, nbytes, latencies, gaps, now - last, stream.dropped)
+                _print_report(
+                    counts, nbytes, latencies, gaps, now - last, stream.dropped, stream.rejected
+                )
                 counts.clear()
                 nbytes.clear()
                 latencies.clear()
@@ -416,9 +418,11 @@ def _print_report(
     gaps: dict[str, int],
     dt: float,
     ring_dropped: int,
+    rejected: int,
 ) -> None:
     if not counts:
-        print("no messages", flush=True)
+        extra = f" ({rejected} skipped as malformed)" if rejected else ""
+        print(f"no messages{extra}", flush=True)
         return
     for key in sorted(counts):
         lat = sorted(latencies.get(key, []))
@@ -430,7 +434,11 @@ def _print_report(
             f"{key:45s} {counts[key] / dt:6.1f} Hz {rate_mb:7.1f} MB/s{lat_txt}  gaps {gaps.get(key, 0)}",
             flush=True,
         )
-    print(f"-- dropped by this listener (slow consumer): {ring_dropped}", flush=True)
+    print(
+        f"-- dropped by this listener (slow consumer): {ring_dropped}; "
+        f"skipped as malformed: {rejected}",
+        flush=True,
+    )
 
 
 def cmd_view(args: argparse.Namespace) -> int:
@@ -517,7 +525,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_denoise(args: argparse.Namespace) -> int:
     from capture_service.denoise.runtime import Denoiser
     from capture_service.denoise.worker import DenoiseWorker
-    from capture_service.transport.session import build_config, client_settings, open_session
+    from capture_service.transport.session import build_config, client_settings
 
     denoiser = Denoiser(
         args.model,
@@ -526,19 +534,46 @@ def cmd_denoise(args: argparse.Namespace) -> int:
         providers=args.providers.split(","),
         threads=args.threads,
     )
-    settings = client_settings(connect=args.connect, listen=args.listen)
+    # client mode: the service's session routes what a client publishes to everyone connected
+    # to it; a peer that does not listen would reach nobody but its own direct connections
+    settings = client_settings(connect=args.connect, listen=args.listen, mode="client")
     conf = build_config(settings, config_file=args.zenoh_config)
-    session = open_session(conf)
     stopped = threading.Event()
     _install_stop_handlers(stopped.set)
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    session = _open_when_reachable(conf, settings.connect, stopped, deadline)
+    if session is None:
+        return 0
     worker = DenoiseWorker(session, denoiser, prefix=args.prefix, rig=args.rig)
     log.info("denoising %s/%s/*/depth/raw with %s", args.prefix, args.rig, denoiser.model_id)
     try:
-        stopped.wait(args.duration)
+        stopped.wait(None if deadline is None else max(0.0, deadline - time.monotonic()))
     finally:
         worker.close()
         session.close()
     return 0
+
+
+def _open_when_reachable(
+    conf: Any, connect: list[str], stopped: threading.Event, deadline: float | None
+) -> Any:
+    """A client session, opened once the service is reachable (a client cannot open without
+    it): says once that it waits, retries every second; None if stopped first."""
+    from capture_service.errors import ConfigError
+    from capture_service.transport.session import open_session
+
+    waiting = False
+    while True:
+        try:
+            return open_session(conf)
+        except ConfigError as exc:
+            if "Unable to connect" not in str(exc):
+                raise
+            if not waiting:
+                log.info("waiting for a capture service at %s ...", ", ".join(connect))
+                waiting = True
+        if stopped.wait(1.0) or (deadline is not None and time.monotonic() >= deadline):
+            return None
 
 
 def _train_extra(module: str) -> Any:

@@ -15,6 +15,7 @@ messages (counted in `stream.dropped`) and never slows the service or other cons
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 from collections import deque
@@ -30,12 +31,15 @@ from capture_service.transport.keys import DEFAULT_PREFIX
 from capture_service.transport.session import build_config, client_settings, open_session
 from capture_service.transport.wire import (
     ImageMessage,
+    Rejections,
     WireFormatError,
     decode_attachment,
     decode_image,
 )
 
 __all__ = ["CaptureClient", "ImageMessage", "JsonMessage", "Stream", "WireFormatError"]
+
+log = logging.getLogger(__name__)
 
 
 class JsonMessage:
@@ -50,17 +54,32 @@ Message = ImageMessage | JsonMessage
 
 
 class Stream:
-    """Messages of one subscription, newest last, at most `buffer` kept."""
+    """Messages of one subscription, newest last, at most `buffer` kept.
+
+    A message that does not decode (not the wire format, a key of the contract missing or
+    out of range, a payload of the wrong length, neither image nor JSON) is skipped: counted
+    in `rejected` and `rejections` (by key), and the first of each kind logged once.
+    """
 
     def __init__(self, session: zenoh.Session, key: str, buffer: int) -> None:
         self.key = key
         self.dropped = 0  # messages pushed out of the ring by newer ones
-        self.invalid = 0  # messages that did not decode
         self.received = 0
+        self._rejections = Rejections(log, f"subscription {key}")
         self._ring: deque[zenoh.Sample] = deque(maxlen=buffer)
         self._cond = threading.Condition()
         self._closed = False
         self._sub = session.declare_subscriber(key, self._on_sample)
+
+    @property
+    def rejected(self) -> int:
+        """Messages skipped because they did not decode."""
+        return self._rejections.total
+
+    @property
+    def rejections(self) -> dict[str, int]:
+        """Skipped messages by key."""
+        return self._rejections.snapshot()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # runs on a Zenoh thread: keep it short, never block
@@ -71,33 +90,43 @@ class Stream:
             self.received += 1
             self._cond.notify()
 
-    def get(self, timeout: float | None = None) -> Message | None:
-        """The oldest buffered message, waiting up to `timeout` s; None if none came."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        with self._cond:
-            while not self._ring:
-                if self._closed:
-                    return None
-                left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0:
-                    return None
-                self._cond.wait(left)
-            sample = self._ring.popleft()
+    def _decode(self, sample: zenoh.Sample) -> Message | None:
         try:
             return decode_sample(sample)
-        except WireFormatError:
-            self.invalid += 1
-            raise
+        except WireFormatError as exc:
+            self._rejections.add(str(sample.key_expr), exc)
+            return None
+
+    def get(self, timeout: float | None = None) -> Message | None:
+        """The oldest buffered message that decodes, waiting up to `timeout` s; None if none
+        came (messages that do not decode are skipped and counted, see `rejected`)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            with self._cond:
+                while not self._ring:
+                    if self._closed:
+                        return None
+                    left = None if deadline is None else deadline - time.monotonic()
+                    if left is not None and left <= 0:
+                        return None
+                    self._cond.wait(left)
+                sample = self._ring.popleft()
+            msg = self._decode(sample)
+            if msg is not None:
+                return msg
 
     def latest(self) -> Message | None:
-        """The newest buffered message (dropping older ones), or None."""
+        """The newest buffered message that decodes (dropping older ones), or None."""
         with self._cond:
-            if not self._ring:
-                return None
-            sample = self._ring.pop()
-            self.dropped += len(self._ring)
+            samples = list(self._ring)
             self._ring.clear()
-        return decode_sample(sample)
+        while samples:
+            msg = self._decode(samples.pop())
+            if msg is not None:
+                with self._cond:
+                    self.dropped += len(samples)
+                return msg
+        return None
 
     def __iter__(self) -> Iterator[Message]:
         while not self._closed:
@@ -121,14 +150,16 @@ class Stream:
 
 
 def decode_sample(sample: zenoh.Sample) -> Message:
+    """An image (wire format v1, every contract key checked) or a JSON message; raises
+    `WireFormatError` for anything else."""
     t_recv = time.time_ns()
     key = str(sample.key_expr)
     attachment = sample.attachment
     if attachment is None:
         try:
             return JsonMessage(key, json.loads(sample.payload.to_bytes()), t_recv)
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise WireFormatError(f"{key}: neither an image nor JSON ({exc})") from None
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+            raise WireFormatError(f"neither an image nor JSON ({exc})") from None
     meta = decode_attachment(attachment.to_bytes())
     return ImageMessage(key, decode_image(sample.payload.to_bytes(), meta), meta, t_recv)
 

@@ -104,7 +104,9 @@ def test_port_in_use_is_one_clear_message(service_process):
     result = run_cli("run", "--duration", "1", "--listen", endpoint(port))
     first.stop()
     assert result.returncode == 2
-    assert "cannot open the Zenoh session" in result.stderr
+    (error,) = [line for line in result.stderr.splitlines() if "error" in line]
+    assert f"cannot listen on {endpoint(port)}: the port is in use" in error
+    assert "--listen" in error and ".rs" not in error and len(error) < 220
     assert "Traceback" not in result.stderr
 
 

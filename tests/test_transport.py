@@ -39,27 +39,36 @@ def make_frame(name: str, n: int, rng: np.random.Generator) -> Frame:
     return Frame(name, f"SN-{name}", depth, ir, 0.001, n, 1000 + n, t, t, INTR)
 
 
+def wire_meta(stream: str = "depth", **extra: object) -> dict[str, object]:
+    """What a publisher adds to an image's own keys (v, format, width, height)."""
+    meta: dict[str, object] = {
+        "rig": "r", "camera": "c", "serial": "SN-c", "stream": stream, "stage": "raw",
+        "set": 1, "frame": 2, "t_device_ns": 3, "t_sync_ns": 4, "t_pub_ns": 5,
+    }  # fmt: skip
+    if stream == "depth":
+        meta["depth_scale"] = 0.001
+    return meta | extra
+
+
 def test_wire_roundtrip_keeps_pixels_and_metadata():
     rng = np.random.default_rng(0)
-    for image in (
-        rng.integers(0, 65535, (3, 5), dtype=np.uint16),
-        rng.integers(0, 255, (3, 5), dtype=np.uint8),
-        rng.integers(0, 255, (3, 5, 3), dtype=np.uint8),
+    for stream, image in (
+        ("depth", rng.integers(0, 65535, (3, 5), dtype=np.uint16)),
+        ("ir", rng.integers(0, 255, (3, 5), dtype=np.uint8)),
+        ("color", rng.integers(0, 255, (3, 5, 3), dtype=np.uint8)),
     ):
-        meta = {"rig": "r", "camera": "c", "stream": "depth", "stage": "raw", "set": 1, "frame": 2}
-        payload, attachment = encode_image(image, meta)
+        payload, attachment = encode_image(image, wire_meta(stream))
         assert len(payload) == image.nbytes  # pixels only, no header, no padding
         decoded_meta = decode_attachment(attachment)
         assert decoded_meta["v"] == 1 and decoded_meta["width"] == 5 and decoded_meta["height"] == 3
         assert np.array_equal(decode_image(payload, decoded_meta), image)
     # z16 is little-endian on the wire whatever the host
-    payload, _ = encode_image(np.array([[0x0102]], np.uint16), meta)
+    payload, _ = encode_image(np.array([[0x0102]], np.uint16), wire_meta())
     assert payload == b"\x02\x01"
 
 
 def test_wire_rejects_malformed_messages():
-    meta = decode_attachment(encode_image(np.zeros((2, 2), np.uint16), {
-        "rig": "r", "camera": "c", "stream": "depth", "stage": "raw", "set": 0, "frame": 0})[1])  # fmt: skip
+    meta = decode_attachment(encode_image(np.zeros((2, 2), np.uint16), wire_meta())[1])
     with pytest.raises(WireFormatError, match="needs 8"):
         decode_image(b"\x00" * 7, meta)
     with pytest.raises(WireFormatError, match="not JSON"):
@@ -70,6 +79,34 @@ def test_wire_rejects_malformed_messages():
         decode_attachment(json.dumps(dict(meta, v=2)).encode())
     with pytest.raises(WireFormatError, match="no wire format"):
         encode_image(np.zeros((2, 2), np.float32), {})
+
+
+def test_every_contract_key_is_checked_for_presence_type_and_range():
+    good = decode_attachment(encode_image(np.zeros((2, 2), np.uint16), wire_meta())[1])
+    denoised = dict(good, stage="denoised", model="m@1", t_denoise_ms=3.5)
+    assert decode_attachment(json.dumps(denoised).encode()) == denoised
+    for base in (good, denoised):
+        for key in base:
+            lacking = {k: v for k, v in base.items() if k != key}
+            with pytest.raises(WireFormatError, match=f"lacks {key}"):
+                decode_attachment(json.dumps(lacking).encode())
+    wrong = {
+        "v": ["1", 1.0, True], "rig": ["", 3, None], "camera": [[], ""], "serial": [7],
+        "stream": ["sound", 0], "stage": ["cooked", None], "format": ["y8", "png", 1],
+        "width": [0, -2, 2.0, "2", 10**9, True], "height": [0, 16385, None],
+        "set": [-1, 1.5, "1"], "frame": [-3, None], "t_device_ns": [-1, 1e9],
+        "t_sync_ns": ["now", -5], "t_pub_ns": [[1]], "depth_scale": [0, -0.001, 2.0, "0.001", None],
+    }  # fmt: skip
+    for key, values in wrong.items():
+        for value in values:
+            with pytest.raises(WireFormatError, match=key if key != "v" else "v"):
+                decode_attachment(json.dumps(dict(good, **{key: value})).encode())
+    for key, value in (("model", ""), ("t_denoise_ms", -1), ("t_denoise_ms", "fast")):
+        with pytest.raises(WireFormatError, match=key):
+            decode_attachment(json.dumps(dict(denoised, **{key: value})).encode())
+    # an IR image needs no depth scale; a depth image without one is refused
+    ir = decode_attachment(encode_image(np.zeros((2, 2), np.uint8), wire_meta("ir"))[1])
+    assert "depth_scale" not in ir
 
 
 @pytest.fixture
@@ -159,18 +196,24 @@ def test_a_subscription_keeps_at_least_one_message(rig_session):
                 client.subscribe("capture/test/a/depth/raw", buffer=bad)
 
 
-def test_client_rejects_a_corrupt_image_message(rig_session):
+def test_client_skips_and_counts_a_corrupt_message_and_goes_on(rig_session, caplog):
     pub, port = rig_session
+    key = "capture/test/x/depth/raw"
     with CaptureClient(connect=[endpoint(port)]) as client:
-        stream = client.subscribe("capture/test/x/depth/raw")
-        bad = json.dumps({"v": 1, "rig": "test", "camera": "x", "stream": "depth",
-                          "stage": "raw", "format": "z16", "width": 4, "height": 4,
-                          "set": 0, "frame": 0}).encode()  # fmt: skip
-        put = lambda: pub.session.put("capture/test/x/depth/raw", b"\x00" * 5, attachment=bad)  # noqa: E731
+        stream = client.subscribe(key)
+        _, bad = encode_image(np.zeros((4, 4), np.uint16), wire_meta(rig="test", camera="x"))
+        put = lambda: pub.session.put(key, b"\x00" * 5, attachment=bad)  # noqa: E731
         assert wait_until(lambda: (put(), stream.received)[1], 10)
-        with pytest.raises(WireFormatError, match="needs 32"):
-            stream.get(timeout=1)
-        assert stream.invalid == 1
+        put()
+        assert stream.get(timeout=0.5) is None  # skipped, not raised
+        assert wait_until(lambda: stream.rejected >= 2, 5)
+        assert stream.rejections == {key: stream.rejected}
+        # logged once for its kind, however many came
+        assert sum("needs 32" in r.getMessage() for r in caplog.records) == 1
+        good, attachment = encode_image(np.full((4, 4), 7, np.uint16), wire_meta(rig="test", camera="x"))  # fmt: skip
+        pub.session.put(key, good, attachment=attachment)
+        msg = stream.get(timeout=5)
+        assert isinstance(msg, ImageMessage) and int(msg.image[0, 0]) == 7
 
 
 def test_default_session_config_is_loopback_without_scouting():

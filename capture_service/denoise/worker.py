@@ -17,6 +17,7 @@ import zenoh
 
 from capture_service.denoise.runtime import Denoiser
 from capture_service.transport.wire import (
+    Rejections,
     WireFormatError,
     decode_attachment,
     decode_image,
@@ -38,7 +39,7 @@ class DenoiseWorker:
         self.received = 0
         self.done = 0
         self.skipped = 0
-        self.invalid = 0
+        self.rejections = Rejections(log, "the denoise worker")
         self._sub = session.declare_subscriber(f"{prefix}/{rig}/*/depth/raw", self._on_sample)
         self._thread = threading.Thread(target=self._run, name="denoise-worker", daemon=True)
         self._thread.start()
@@ -63,14 +64,17 @@ class DenoiseWorker:
                 sample = self._newest.pop(key)
             try:
                 self._denoise(key, sample)
-            except (WireFormatError, ValueError) as exc:
-                self.invalid += 1
-                log.warning("%s: skipped a frame that cannot be denoised: %s", key, exc)
+            except WireFormatError as exc:
+                self.rejections.add(key, exc)
+            except Exception as exc:  # a message must never end the worker's thread
+                self.rejections.add(key, f"cannot be denoised: {type(exc).__name__}: {exc}")
 
     def _denoise(self, key: str, sample: zenoh.Sample) -> None:
         if sample.attachment is None:
             raise WireFormatError("no attachment")
         meta = decode_attachment(sample.attachment.to_bytes())
+        if meta["stream"] != "depth" or meta["stage"] != "raw":
+            raise WireFormatError(f"a {meta['stage']} {meta['stream']} image on a raw depth key")
         depth = decode_image(sample.payload.to_bytes(), meta)
         t0 = time.perf_counter()
         denoised = self.denoiser.denoise(depth, float(meta["depth_scale"]), str(meta["camera"]))
@@ -95,7 +99,7 @@ class DenoiseWorker:
             "received": self.received,
             "done": self.done,
             "skipped": self.skipped,
-            "invalid": self.invalid,
+            "rejected": self.rejections.total,
         }
 
     def close(self) -> None:

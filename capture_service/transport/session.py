@@ -108,12 +108,24 @@ def _insert(conf: zenoh.Config, key: str, value: object) -> None:
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """`zenoh.open`, its errors turned into one plain sentence (no Rust source paths)."""
     _init_zenoh_logging()
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        msg = str(exc)
-        hint = ""
-        if "Address already in use" in msg or "AddrInUse" in msg:
-            hint = "; another process already listens there (a running service?): pick another --listen port"
-        raise ConfigError(f"cannot open the Zenoh session: {msg}{hint}") from None
+        msg = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", " ".join(str(exc).split()))
+        busy = re.search(r"bound to (\S+?):? \[", msg)
+        if busy and ("Address already in use" in msg or "AddrInUse" in msg):
+            raise ConfigError(
+                f"cannot listen on {busy.group(1)}: the port is in use (is a capture service "
+                "already running?); stop that process or pick another --listen endpoint"
+            ) from None
+        unreachable = re.search(r"Unable to connect to any of \[(.*)\]", msg)
+        if unreachable:
+            found = re.findall(r"(?:tcp|udp|tls|quic|ws|unixsock-stream)/[^\s\])]+", unreachable.group(1))  # fmt: skip
+            where = ", ".join(found) if found else unreachable.group(1)
+            raise ConfigError(
+                f"Unable to connect to {where}: no capture service answers there; start "
+                "`capture-service run` first, or point --connect at it"
+            ) from None
+        raise ConfigError(f"cannot open the Zenoh session: {msg}") from None

@@ -8,18 +8,21 @@ per set (using the frameset message to know which cameras to expect) and logged 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from capture_service.client import CaptureClient, ImageMessage, JsonMessage, Stream, WireFormatError
+from capture_service.client import CaptureClient, ImageMessage, JsonMessage, Stream
 from capture_service.config import ViewerConfig
 from capture_service.errors import UserError
+from capture_service.transport.wire import Rejections
 from capture_service.viewer.rerun_log import CameraFrame, RigLogger
 from capture_service.viewer.sink import SinkSpec
 
@@ -43,32 +46,115 @@ class _PendingSet:
         return all(c in self.depth and c in self.ir for c in cams)
 
 
+def _int(data: Mapping[str, Any], key: str) -> int:
+    value = data.get(key)
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise ValueError(f"{key!r} must be an integer >= 0, not {value!r:.40}")
+    return value
+
+
+def _number(data: Mapping[str, Any], key: str, positive: bool = False) -> float:
+    value = data.get(key)
+    if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"{key!r} must be a number, not {value!r:.40}")
+    if positive and value <= 0:
+        raise ValueError(f"{key!r} must be > 0, not {value!r}")
+    return float(value)
+
+
+def _mapping(data: Any, what: str) -> Mapping[str, Any]:
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{what} must be a JSON object, not {type(data).__name__}")
+    return data
+
+
+def check_frameset(data: Any) -> tuple[int, int, dict[str, Any]]:
+    """(set id, t_sync_ns, the message) of a well-formed frameset message; ValueError else."""
+    data = _mapping(data, "a frameset")
+    frames = _mapping(data.get("frames"), "'frames'")
+    for cam, f in frames.items():
+        _int(_mapping(f, f"frame {cam!r:.40}"), "t_sync_ns")
+    if "skew_ns" in data:
+        _number(data, "skew_ns")
+    return _int(data, "set"), _int(data, "t_sync_ns"), dict(data)
+
+
+def check_info(data: Any) -> dict[str, Any]:
+    """A camera info message with what the viewer reads from it; ValueError else."""
+    data = _mapping(data, "camera info")
+    if not isinstance(data.get("name"), str):
+        raise ValueError("camera info needs a 'name'")
+    for key in ("width", "height"):
+        if _int(data, key) == 0:
+            raise ValueError(f"camera info {key!r} must be > 0")
+    k = _mapping(data.get("intrinsics"), "'intrinsics'")
+    for key in ("fx", "fy"):
+        _number(k, key, positive=True)
+    for key in ("cx", "cy"):
+        _number(k, key)
+    T = _mapping(data.get("extrinsics"), "'extrinsics'").get("T_rig_camera")
+    values = np.asarray(T, dtype=object).ravel() if isinstance(T, list) else None
+    if (
+        values is None
+        or values.size != 16
+        or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in values
+        )
+    ):
+        raise ValueError("'extrinsics.T_rig_camera' must be 16 numbers (4x4, row-major)")
+    return dict(data)
+
+
+def check_status(data: Any) -> dict[str, Any]:
+    """A status message with what the viewer reads from it; ValueError else."""
+    data = _mapping(data, "a status")
+    _int(data, "t_ns")
+    for cam, c in _mapping(data.get("cameras", {}), "'cameras'").items():
+        c = _mapping(c, f"camera {cam!r:.40}")
+        if "latency_ms" in c and c["latency_ms"] is not None:
+            _mapping(c["latency_ms"], "'latency_ms'")
+    _mapping(data.get("sets", {}), "'sets'")
+    return dict(data)
+
+
 class ZenohRigView:
     """Feeds one rig's Zenoh messages into a RigLogger."""
 
-    def __init__(self, logger: RigLogger) -> None:
+    def __init__(self, logger: RigLogger, cameras: Iterable[str]) -> None:
         self.logger = logger
+        self.cameras = set(cameras)
         self._pending: dict[int, _PendingSet] = {}
         self._ir: dict[str, deque[tuple[int, npt.NDArray[np.uint8]]]] = {}
         self._done: deque[int] = deque(maxlen=64)  # set ids already logged
 
     def handle(self, msg: ImageMessage | JsonMessage) -> None:
+        """Take one message; raises ValueError (changing nothing) for one that is not what
+        its key promises, or that names a camera the rig does not have."""
         key = msg.key
         if isinstance(msg, JsonMessage):
             if key.endswith("/info"):
-                self.logger.submit_info(msg.data)
+                info = check_info(msg.data)
+                self._known(info["name"])
+                self.logger.submit_info(info)
             elif key.endswith("/status"):
-                self.logger.submit_stats(msg.data)
+                self.logger.submit_stats(check_status(msg.data))
             elif key.endswith("/frameset"):
-                set_id = int(msg.data["set"])
+                set_id, t_sync_ns, data = check_frameset(msg.data)
+                for cam in data["frames"]:
+                    self._known(cam)
                 if self.logger.wants(set_id):
-                    self._set(set_id, int(msg.data["t_sync_ns"])).frameset = msg.data
+                    self._set(set_id, t_sync_ns).frameset = data
             return
         meta = msg.meta
-        cam, set_id = str(meta["camera"]), int(meta["set"])
-        if meta.get("stream") == "ir":
+        cam, set_id = self._known(meta["camera"]), int(meta["set"])
+        if meta["stream"] == "ir":
+            if meta["stage"] != "raw":
+                return
             self._ir.setdefault(cam, deque(maxlen=32)).append((set_id, msg.image))
-        if meta.get("stage") == "denoised":
+        elif meta["stream"] != "depth":
+            return
+        elif meta["stage"] == "denoised":
             frame = CameraFrame(cam, None, float(meta["depth_scale"]), self._ir_of(cam, set_id))
             self.logger.submit_denoised(
                 frame, msg.image, set_id, int(meta["t_sync_ns"]), meta.get("t_denoise_ms")
@@ -77,10 +163,15 @@ class ZenohRigView:
         if not self.logger.wants(set_id) or set_id in self._done:
             return
         pending = self._set(set_id, int(meta["t_sync_ns"]))
-        if meta.get("stream") == "ir":
+        if meta["stream"] == "ir":
             pending.ir[cam] = msg
-        elif meta.get("stage") == "raw":
+        elif meta["stage"] == "raw":
             pending.depth[cam] = msg
+
+    def _known(self, cam: str) -> str:
+        if cam not in self.cameras:
+            raise ValueError(f"camera {cam!r:.40} is not one of the rig's ({', '.join(sorted(self.cameras))})")  # fmt: skip
+        return cam
 
     def _ir_of(self, cam: str, set_id: int) -> npt.NDArray[np.uint8] | None:
         recent = self._ir.get(cam)
@@ -167,7 +258,8 @@ def view_service(
     cameras = sorted(status.get("cameras", {}))
     denoised = bool(status.get("denoiser", {}).get("enabled", False))
     logger = RigLogger(rig_name, spec, config, cameras=cameras, denoised=denoised)
-    view = ZenohRigView(logger)
+    view = ZenohRigView(logger, cameras)
+    rejections = Rejections(log, "the viewer")
     base = f"{client.prefix}/{rig_name}"
     streams: list[Stream] = []
     try:
@@ -193,14 +285,13 @@ def view_service(
             got = 0
             for stream in streams:
                 for _ in range(64):
-                    try:
-                        msg = stream.get(timeout=0)
-                    except WireFormatError:  # counted by the stream
-                        log.debug("undecodable message on %s", stream.key, exc_info=True)
-                        continue
+                    msg = stream.get(timeout=0)  # skips and counts what does not decode
                     if msg is None:
                         break
-                    view.handle(msg)
+                    try:
+                        view.handle(msg)
+                    except ValueError as exc:
+                        rejections.add(msg.key, exc)
                     got += 1
             view.flush()
             if not got:
@@ -211,6 +302,7 @@ def view_service(
             stream.close()
         logger.close()
     ring_dropped = sum(s.dropped for s in streams)
-    result = dict(logger.status(), subscription_dropped=ring_dropped)
+    rejected = rejections.total + sum(s.rejected for s in streams)
+    result = dict(logger.status(), subscription_dropped=ring_dropped, rejected=rejected)
     log.info("viewer stopped: %s", result)
     return result
