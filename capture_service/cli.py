@@ -11,6 +11,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
@@ -282,7 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # --debug anywhere on the line, before or after the command (not after a bare "--")
+    end = argv.index("--") if "--" in argv else len(argv)
+    debug = "--debug" in argv[:end]
+    argv = [a for i, a in enumerate(argv) if not (i < end and a == "--debug")]
     args = parser.parse_args(argv)
+    args.debug = debug
     logging.basicConfig(
         level=logging.DEBUG if args.debug else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -297,7 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.handler(args))
     except UserError as exc:
         if args.debug:
-            raise
+            traceback.print_exc()
         print(f"capture-service: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -324,6 +331,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from capture_service.service import CaptureService
     from capture_service.viewer.sink import parse_spec
 
+    # at once: loading the model and the first frames take a few seconds
+    log.info("capture-service %s starting%s", __version__, f" with {args.config}" if args.config else "")  # fmt: skip
     if args.config:
         config = load_config(args.config)
     else:

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 from conftest import endpoint, free_port
 
 
@@ -46,10 +47,12 @@ def test_malformed_yaml(tmp_path):
     assert "Traceback" not in result.stderr
 
 
-def test_debug_shows_the_traceback(tmp_path):
-    result = run_cli("--debug", "run", "--config", str(tmp_path / "absent.yaml"))
-    assert result.returncode != 0
-    assert "Traceback" in result.stderr
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_debug_anywhere_shows_the_traceback_and_keeps_the_exit_status(tmp_path, where):
+    args = ["run", "--config", str(tmp_path / "absent.yaml")]
+    result = run_cli(*(["--debug", *args] if where == "before" else [*args, "--debug"]))
+    assert result.returncode == 2
+    assert "Traceback" in result.stderr and "absent.yaml" in result.stderr.splitlines()[-1]
 
 
 def test_devices_says_plainly_there_are_none():
