@@ -331,8 +331,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     from capture_service.service import CaptureService
     from capture_service.viewer.sink import parse_spec
 
-    # at once: loading the model and the first frames take a few seconds
-    log.info("capture-service %s starting%s", __version__, f" with {args.config}" if args.config else "")  # fmt: skip
     if args.config:
         config = load_config(args.config)
     else:
@@ -359,6 +357,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.no_denoise:
         config.denoiser.enabled = False
     rerun = parse_spec(args.rerun) if args.rerun is not None else None
+    # once the config holds, at once: the model's warm-up and the first frames take seconds
+    log.info("capture-service %s starting: %s rig %r, %d cameras", __version__,
+             config.cameras[0].backend, config.rig, len(config.cameras))  # fmt: skip
     service = CaptureService(
         config,
         listen=args.listen,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -47,6 +48,14 @@ def test_malformed_yaml(tmp_path):
     assert "Traceback" not in result.stderr
 
 
+def beyond_starting(stderr: str) -> list[str]:
+    """stderr's lines after `run`'s starting line (logged once the config holds)."""
+    lines = stderr.strip().splitlines()
+    if lines and " starting: " in lines[0]:
+        lines = lines[1:]
+    return lines
+
+
 @pytest.mark.parametrize("where", ["before", "after"])
 def test_debug_anywhere_shows_the_traceback_and_keeps_the_exit_status(tmp_path, where):
     args = ["run", "--config", str(tmp_path / "absent.yaml")]
@@ -89,10 +98,13 @@ def test_an_absent_camera_names_the_camera_and_the_fix(tmp_path):
     )
     result = run_cli("run", "--config", str(cfg), "--duration", "1")
     assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == [
-        "capture-service: error: camera front: no RealSense with serial 123 is attached "
-        "(attached: none); fix the serial in the config, or run `capture-service devices`"
-    ]
+    (error,) = beyond_starting(result.stderr)
+    # whatever is attached to this host (no camera has serial 123)
+    assert re.fullmatch(
+        r"capture-service: error: camera front: no RealSense with serial 123 is attached "
+        r"\(attached: [^)]*\); fix the serial in the config, or run `capture-service devices`",
+        error,
+    ), error
 
 
 def test_port_in_use_is_one_clear_message(service_process):
@@ -118,10 +130,8 @@ def test_invalid_zenoh_config_file_is_one_line(tmp_path):
     bad.write_text('{ mode: "peer", listen: ')
     result = run_cli("run", "--duration", "1", "--zenoh-config", str(bad))
     assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(
-        f"capture-service: error: {bad}: invalid Zenoh config"
-    )
+    (error,) = beyond_starting(result.stderr)
+    assert error.startswith(f"capture-service: error: {bad}: invalid Zenoh config")
 
 
 def test_run_attached_without_cameras_says_so():
