@@ -101,18 +101,33 @@ def test_presets_leave_the_documented_share_of_zeros():
     assert zeros["high_density"] < zeros["default"] - 0.1
 
 
-def test_invalid_pixels_include_occlusion_shadows_and_edges(rig):
+def test_occlusion_shadows_are_invalid_and_valid_edge_pixels_fly(rig):
+    """Measured against the scene's geometry (the clean depth), not the sensor model's code."""
     cam = rig.cameras[3]
     shot = cam.capture(0)
-    truth = shot.truth.astype(np.float32)
-    # depth edges: a jump of more than 10 % to the next pixel on the right
-    jump = np.zeros_like(truth, dtype=bool)
-    jump[:, :-1] = np.abs(truth[:, 1:] - truth[:, :-1]) > 0.1 * truth[:, :-1]
-    edge_invalid = (shot.depth[jump] == 0).mean()
-    assert edge_invalid > 0.6  # high accuracy drops most edge pixels
-    # flying pixels: valid edge pixels far from both neighbours' truth
-    valid_edges = jump & (shot.depth > 0)
-    assert valid_edges.sum() > 0
+    z = shot.truth.astype(np.float64) / 1000.0  # 0 = out of range
+    d = shot.depth.astype(np.float64) / 1000.0
+    h, w = z.shape
+    # occlusion shadows: the right imager (baseline to the right) sees pixel x at x - f B / z;
+    # x is hidden when a surface to its right lands left of that column (by over a pixel)
+    disp = np.where(z > 0, cam.info.intrinsics.fx * BASELINE_M / np.maximum(z, 1e-6), np.nan)
+    u = np.where(z > 0, np.arange(w)[None, :] - disp, np.inf)
+    from_right = np.minimum.accumulate(u[:, ::-1], axis=1)[:, ::-1]
+    right_of = np.concatenate([from_right[:, 1:], np.full((h, 1), np.inf)], axis=1)
+    shadow = (z > 0) & (right_of < u - 1.0)
+    # depth edges: the 3x3 neighbourhood spans more than 4 % of the depth
+    padded = np.pad(np.where(z > 0, z, np.nan), 1, mode="edge")
+    window = np.stack([padded[dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)])
+    edge = (z > 0) & (np.nanmax(window, 0) - np.nanmin(window, 0) > 0.04 * z)
+    plain = (z > 0) & ~shadow & ~edge
+    assert shadow.sum() > 500 and edge.sum() > 1000  # the scene has both
+    assert (d[shadow] == 0).mean() > 0.98  # what the right imager cannot see has no depth
+    # flying pixels: the edge pixels that keep a depth mostly land off their own surface
+    off = np.abs(d - z) > 0.03 * z
+    valid = d > 0
+    assert (valid & edge).sum() > 100
+    assert off[valid & edge].mean() > 0.5
+    assert off[valid & plain].mean() < 0.01  # while flat surfaces stay on their surface
 
 
 def test_ir_texture_is_the_same_surface_pattern_from_another_camera(rig):

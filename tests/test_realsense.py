@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import ast
 import logging
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -79,11 +81,19 @@ class Collect:
             return [s for s in self.sets if s.complete]
 
 
-def test_sdk_loads_with_the_bundled_libusb():
-    rs = load_sdk()
-    assert rs.__version__.startswith("2.")
-    # no camera on a build machine: the SDK answers with an empty list
-    assert isinstance(len(rs.context().query_devices()), int)
+def test_sdk_loads_with_the_bundled_libusb_in_a_fresh_script():
+    # the README's snippet for a lab's own scripts, in a new interpreter: libusb from the
+    # wheel, the SDK's context answers (with whatever is attached: a list of serials)
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    snippet = readme.split("from capture_service.sources.realsense.sdk import load_sdk", 1)[1]
+    snippet = (
+        "from capture_service.sources.realsense.sdk import load_sdk" + snippet.split("```", 1)[0]
+    )
+    result = subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    serials = ast.literal_eval(result.stdout.strip())
+    assert isinstance(serials, list) and all(isinstance(s, str) and s for s in serials)
+    assert load_sdk().__version__.startswith("2.")
 
 
 def test_injected_frames_arrive_intact_in_framesets(fakes):
