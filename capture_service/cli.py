@@ -21,6 +21,7 @@ from typing import Any
 from capture_service import __version__
 from capture_service.denoise import SHIPPED_MODEL
 from capture_service.errors import UserError
+from capture_service.stats import percentile
 
 log = logging.getLogger("capture_service")
 
@@ -435,10 +436,9 @@ def _print_report(
         print(f"no messages{extra}", flush=True)
         return
     for key in sorted(counts):
-        lat = sorted(latencies.get(key, []))
-        lat_txt = (
-            f"  latency p50 {lat[len(lat) // 2]:6.2f} ms  max {lat[-1]:6.2f} ms" if lat else ""
-        )
+        lat = latencies.get(key, [])
+        p50 = percentile(lat, 50)
+        lat_txt = f"  latency p50 {p50:6.2f} ms  max {max(lat):6.2f} ms" if p50 is not None else ""
         rate_mb = nbytes.get(key, 0) / dt / 1e6
         print(
             f"{key:45s} {counts[key] / dt:6.1f} Hz {rate_mb:7.1f} MB/s{lat_txt}  gaps {gaps.get(key, 0)}",

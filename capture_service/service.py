@@ -17,6 +17,7 @@ from capture_service.denoise.stage import DenoiseStage
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
+from capture_service.stats import percentile
 from capture_service.sync import SyncAssembler, SyncMonitor
 from capture_service.transport.keys import Keys
 from capture_service.transport.publisher import RigPublisher
@@ -24,13 +25,6 @@ from capture_service.transport.session import build_config, exposure_warnings, o
 from capture_service.viewer.sink import SinkSpec, spec_from_config
 
 log = logging.getLogger(__name__)
-
-
-def _percentile(values: deque[float] | list[float], q: float) -> float | None:
-    if not values:
-        return None
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
 
 @dataclass
@@ -363,8 +357,8 @@ class CaptureService:
                 "restarts": s.restarts,
                 "reconnects": reader.reconnects,
                 "latency_ms": {
-                    "p50": _percentile(m.latency_ms, 0.5),
-                    "p99": _percentile(m.latency_ms, 0.99),
+                    "p50": percentile(m.latency_ms, 50),
+                    "p99": percentile(m.latency_ms, 99),
                 },
             }
         return {
@@ -380,7 +374,7 @@ class CaptureService:
                 "complete": sync.complete,
                 "partial": sync.partial,
                 "dropped": self._sets_dropped,
-                "skew_ms_p50": _percentile(self._skew_ms, 0.5),
+                "skew_ms_p50": percentile(self._skew_ms, 50),
                 "skew_ms_max": max(self._skew_ms) if self._skew_ms else None,
             },
             "sync": self._sync_report,
@@ -396,7 +390,7 @@ class CaptureService:
             for r in self.readers
         )
         lat = [v for m in self._metrics.values() for v in m.latency_ms]
-        p50, p99 = _percentile(lat, 0.5), _percentile(lat, 0.99)
+        p50, p99 = percentile(lat, 50), percentile(lat, 99)
         sync = self.assembler.stats
         lat_txt = f"{p50:.1f}/{p99:.1f} ms" if p50 is not None and p99 is not None else "-"
         line = (

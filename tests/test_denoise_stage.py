@@ -8,47 +8,61 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
+from conftest import endpoint, free_port, wait_until
+from test_service_e2e import Collector, published_counts
 
-torch = pytest.importorskip("torch")
+from capture_service.client import CaptureClient
+from capture_service.denoise import SHIPPED_MODEL
+from capture_service.denoise.baselines import BilateralDenoiser
+from capture_service.denoise.runtime import Denoiser
+from capture_service.denoise.stage import DenoiseStage
+from capture_service.frames import Frame, FrameSet, Intrinsics
 
-from conftest import endpoint, free_port  # noqa: E402
-from test_service_e2e import Collector, published_counts  # noqa: E402
-
-from capture_service.client import CaptureClient  # noqa: E402
-from capture_service.denoise.runtime import Denoiser  # noqa: E402
-from capture_service.denoise.stage import DenoiseStage  # noqa: E402
-from capture_service.frames import Frame, FrameSet, Intrinsics  # noqa: E402
-from capture_service.training.export import export_onnx, save_checkpoint  # noqa: E402
-from capture_service.training.network import DenoiserNet  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    torch.manual_seed(1)
-    folder = tmp_path_factory.mktemp("model")
-    save_checkpoint(DenoiserNet(ndf=2), folder / "net.pt", depth_clip_m=(0.3, 10.0))
-    export_onnx(folder / "net.pt", folder / "tiny.onnx")
-    return folder / "tiny.onnx"
+MODEL_ID = f"{SHIPPED_MODEL.stem}@"
+INTR = Intrinsics(640, 360, 500, 500, 320, 180)
 
 
-def test_a_slow_denoiser_skips_old_sets_and_never_queues(tiny_model):
-    den = Denoiser(tiny_model, warmup_shape=(360, 640))
-    done: list[tuple[int, str]] = []
-    stage = DenoiseStage(den, lambda f, d, set_id, t, ms: done.append((set_id, f.camera)))
-    intr = Intrinsics(640, 360, 500, 500, 320, 180)
+def _sets(count: int, cameras: tuple[str, ...] = ("a", "b")) -> list[FrameSet]:
     depth = np.full((360, 640), 1500, np.uint16)
     ir = np.zeros((360, 640), np.uint8)
-    for k in range(60):  # 60 sets at once: far faster than it can denoise
-        frames = {c: Frame(c, c, depth, ir, 0.001, k, 0, 0, 0, intr) for c in ("a", "b")}
-        stage.submit(FrameSet(k, 0, frames))
-    time.sleep(1.0)
-    stage.close()
+    return [
+        FrameSet(k, 0, {c: Frame(c, c, depth, ir, 0.001, k, 0, 0, 0, INTR) for c in cameras})
+        for k in range(count)
+    ]
+
+
+def test_a_slow_denoiser_skips_old_sets_and_never_queues():
+    den = Denoiser(SHIPPED_MODEL, warmup_shape=(360, 640))
+    done: list[tuple[int, str]] = []
+    stage = DenoiseStage(den, lambda f, d, set_id, t, ms: done.append((set_id, f.camera)))
+    try:
+        for fs in _sets(60):  # 60 sets at once: far faster than it can denoise
+            stage.submit(fs)
+        # every set is done or skipped once the newest has been served
+        assert wait_until(lambda: stage.status()["sets_done"] + stage.status()["skipped"] == 60, 60)  # fmt: skip
+    finally:
+        stage.close()
     sets_done = sorted({s for s, _ in done})
     assert stage.stats.sets_in == 60
-    assert stage.stats.sets_done + stage.stats.skipped >= 59  # done or skipped, nothing queued
     assert stage.stats.skipped > 30
     assert 59 in sets_done  # the newest set is always served
     assert all(len([1 for s, _ in done if s == k]) == 2 for k in sets_done)  # whole sets
+
+
+def test_several_workers_keep_consistent_statistics():
+    # a fast real denoiser and four workers updating the counters at once
+    stage = DenoiseStage(BilateralDenoiser(), lambda *a: None, workers=4)
+    try:
+        for fs in _sets(400, ("a", "b", "c")):
+            stage.submit(fs)
+            status = stage.status()  # read while the workers write
+            assert status["sets_done"] + status["skipped"] <= status["sets_in"]
+        assert wait_until(lambda: (s := stage.status())["sets_done"] + s["skipped"] == 400, 60)
+    finally:
+        stage.close()
+    status = stage.status()
+    assert status["sets_in"] == 400 and status["frames_done"] == 3 * status["sets_done"]
+    assert status["errors"] == 0 and status["latency_ms_p50"] > 0
 
 
 @pytest.mark.slow
@@ -61,7 +75,7 @@ def test_a_slow_denoiser_skips_old_sets_and_never_queues(tiny_model):
     ],
     ids=["onnxruntime", "openvino-bf16"],
 )
-def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, service_process, engine):
+def test_service_publishes_denoised_depth_beside_raw(tmp_path, service_process, engine):
     if "openvino" in engine:
         pytest.importorskip("openvino")
     client_port, service_port = free_port(), free_port()
@@ -71,7 +85,7 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, servi
         "cameras:\n" + "".join(
             f"  - {{name: cam{i}, serial: S{i}, sync_role: {'master' if i == 0 else 'slave'}}}\n"
             for i in range(4)
-        ) + f"denoiser: {{enabled: true, model: '{tiny_model}', {engine[1:-1]}}}\n"
+        ) + f"denoiser: {{enabled: true, model: '{SHIPPED_MODEL}', {engine[1:-1]}}}\n"
         "status_interval_s: 0.5\n"
     )  # fmt: skip
     with CaptureClient(listen=[endpoint(client_port)], connect=[]) as client:
@@ -94,7 +108,7 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, servi
         twin = raw[(meta["camera"], meta["frame"])]
         assert meta["stage"] == "denoised" and meta["format"] == "z16"
         assert (meta["set"], meta["t_sync_ns"]) == (twin["set"], twin["t_sync_ns"])
-        assert meta["model"].startswith("tiny@") and meta["t_denoise_ms"] > 0
+        assert meta["model"].startswith(MODEL_ID) and meta["t_denoise_ms"] > 0
     # zero exactly where raw is zero
     checked = 0
     for key, meta in den[:8]:
@@ -107,11 +121,13 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, tiny_model, servi
     assert checked > 0
     statuses = [m.data for m in collector.json if m.key == "capture/mock/status"]
     d = statuses[-1]["denoiser"]
-    assert d["enabled"] is True and d["frames_done"] > 0 and d["model"].startswith("tiny@")
+    # the last status may have gone out before the last frames were done
+    assert d["enabled"] is True and max(m["denoiser"]["frames_done"] for m in statuses) > 0 and d["model"].startswith(MODEL_ID)
     if "openvino" in engine:
         # fp32 only where the CPU has no bf16 arithmetic
         (label,) = d["providers"]
-        assert label in ("OpenVINO CPU (bf16, output layer fp32)", "OpenVINO CPU (fp32)")
+        # the shipped (filtered) form runs all in bf16; see docs/model-format.md
+        assert label in ("OpenVINO CPU (bf16)", "OpenVINO CPU (fp32)")
         assert d["model"].endswith("+bf16") == ("bf16" in label)
     else:
         assert d["providers"] == ["CPUExecutionProvider"]

@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from capture_service.frames import Frame, FrameSet
 from capture_service.priority import lower_this_thread
+from capture_service.stats import percentile
 
 log = logging.getLogger(__name__)
 
@@ -50,11 +51,16 @@ class ErrorStats:
     sq_sum: float = 0.0
     pixels: int = 0
 
-    def add(self, estimate: npt.NDArray[np.uint16], truth: npt.NDArray[np.uint16], valid: npt.NDArray[np.bool_], mm_per_unit: float) -> None:  # fmt: skip
+    @staticmethod
+    def measure(estimate: npt.NDArray[np.uint16], truth: npt.NDArray[np.uint16], valid: npt.NDArray[np.bool_], mm_per_unit: float) -> tuple[float, float, int]:  # fmt: skip
+        """(sum of |error|, sum of error², pixels) of one frame."""
         diff = (estimate[valid].astype(np.float64) - truth[valid].astype(np.float64)) * mm_per_unit
-        self.abs_sum += float(np.abs(diff).sum())
-        self.sq_sum += float(np.square(diff).sum())
-        self.pixels += int(valid.sum())
+        return float(np.abs(diff).sum()), float(np.square(diff).sum()), int(valid.sum())
+
+    def add(self, measured: tuple[float, float, int]) -> None:
+        self.abs_sum += measured[0]
+        self.sq_sum += measured[1]
+        self.pixels += measured[2]
 
     def summary(self) -> dict[str, float | None]:
         if not self.pixels:
@@ -85,6 +91,8 @@ class DenoiseStage:
         self._newest: FrameSet | None = None
         self._stop = False
         self.stats = DenoiseStats()
+        # several workers update the statistics and status() reads them from another thread
+        self._stats_lock = threading.Lock()
         self._threads = [
             threading.Thread(target=self._run, name=f"denoise-{i}", daemon=True)
             for i in range(workers)
@@ -94,7 +102,7 @@ class DenoiseStage:
 
     def submit(self, fs: FrameSet) -> None:
         """Offer the newest set (never blocks). An older set still waiting is skipped."""
-        with self._cond:
+        with self._cond, self._stats_lock:
             self.stats.sets_in += 1
             if self._newest is not None:
                 self.stats.skipped += 1
@@ -124,37 +132,46 @@ class DenoiseStage:
                 try:
                     self._denoise_frame(frame, fs)
                 except Exception:  # one bad frame must not stop the stage
-                    self.stats.errors += 1
+                    with self._stats_lock:
+                        self.stats.errors += 1
                     log.exception("%s: denoising frame %d failed", frame.camera, frame.frame_number)
-            self.stats.sets_done += 1
+            with self._stats_lock:
+                self.stats.sets_done += 1
 
     def _denoise_frame(self, frame: Frame, fs: FrameSet) -> None:
         t0 = time.perf_counter()
         denoised = self.denoiser.denoise(frame.depth, frame.depth_scale, frame.camera)
         t_ms = 1000 * (time.perf_counter() - t0)
         self._publish(frame, denoised, fs.set_id, fs.t_sync_ns, t_ms)
-        self.stats.frames_done += 1
-        self.stats.latency_ms.append(t_ms)
+        errors = None
         if frame.truth is not None:
             valid = (frame.depth > 0) & (frame.truth > 0)
             mm = frame.depth_scale * 1000.0
-            self.stats.raw_error.add(frame.depth, frame.truth, valid, mm)
-            self.stats.denoised_error.add(denoised, frame.truth, valid, mm)
+            errors = (
+                ErrorStats.measure(frame.depth, frame.truth, valid, mm),
+                ErrorStats.measure(denoised, frame.truth, valid, mm),
+            )
+        with self._stats_lock:
+            self.stats.frames_done += 1
+            self.stats.latency_ms.append(t_ms)
+            if errors is not None:
+                self.stats.raw_error.add(errors[0])
+                self.stats.denoised_error.add(errors[1])
 
     def status(self) -> dict[str, object]:
-        lat = sorted(self.stats.latency_ms)
+        with self._stats_lock:
+            st = self.stats
+            counts = {
+                "sets_in": st.sets_in, "sets_done": st.sets_done, "frames_done": st.frames_done,
+                "skipped": st.skipped, "errors": st.errors,
+            }  # fmt: skip
+            latency = list(st.latency_ms)
+            error_vs_truth = {"raw": st.raw_error.summary(), "denoised": st.denoised_error.summary()}  # fmt: skip
         return {
             "enabled": True,
             "model": self.denoiser.model_id,
             "providers": self.denoiser.providers,
-            "sets_in": self.stats.sets_in,
-            "sets_done": self.stats.sets_done,
-            "frames_done": self.stats.frames_done,
-            "skipped": self.stats.skipped,
-            "errors": self.stats.errors,
-            "latency_ms_p50": lat[len(lat) // 2] if lat else None,
-            "error_vs_truth": {
-                "raw": self.stats.raw_error.summary(),
-                "denoised": self.stats.denoised_error.summary(),
-            },
+            **counts,
+            "latency_ms_p50": percentile(latency, 50),
+            "error_vs_truth": error_vs_truth,
         }

@@ -23,6 +23,7 @@ import numpy.typing as npt
 from capture_service.config import ViewerConfig
 from capture_service.frames import Frame, FrameSet
 from capture_service.priority import lower_this_thread
+from capture_service.stats import percentile
 from capture_service.viewer import paths
 from capture_service.viewer.blueprint import rig_blueprint
 from capture_service.viewer.sink import OpenedSink, SinkSpec, disable_analytics, open_sink
@@ -214,7 +215,7 @@ class RigLogger:
 
     def status(self) -> dict[str, Any]:
         c = self.counters
-        ms = sorted(c.log_ms)
+        p50 = percentile(c.log_ms, 50)
         return {
             "mode": self.spec.mode,
             "target": self.spec.target,
@@ -224,7 +225,7 @@ class RigLogger:
             "denoised_logged": c.denoised_logged,
             "dropped": c.dropped,
             "errors": c.errors,
-            "log_ms_p50": round(ms[len(ms) // 2], 3) if ms else None,
+            "log_ms_p50": None if p50 is None else round(p50, 3),
         }
 
     def close(self, timeout_s: float = 10.0) -> None:
