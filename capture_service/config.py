@@ -301,18 +301,21 @@ class ServiceConfig(_Model):
         return int(ms * 1e6) if ms is not None else int(1.5e9 / self.fps)
 
 
-def default_mock_config(num_cameras: int = 4) -> ServiceConfig:
-    """The built-in rig: four simulated D415s on the H-frame, cam0 the sync master."""
-    cams = [
-        CameraConfig(
-            name=f"cam{i}",
-            serial=f"MOCK{i:08d}",
-            backend="mock",
-            sync_role="master" if i == 0 else "slave",
-        )
+def _mock_cameras(num_cameras: int = 4) -> list[dict[str, str]]:
+    return [
+        {
+            "name": f"cam{i}",
+            "serial": f"MOCK{i:08d}",
+            "backend": "mock",
+            "sync_role": "master" if i == 0 else "slave",
+        }
         for i in range(num_cameras)
     ]
-    return ServiceConfig(cameras=cams)
+
+
+def default_mock_config(num_cameras: int = 4) -> ServiceConfig:
+    """The built-in rig: four simulated D415s on the H-frame, cam0 the sync master."""
+    return ServiceConfig(cameras=[CameraConfig(**c) for c in _mock_cameras(num_cameras)])
 
 
 # --- loading -----------------------------------------------------------------------------------
@@ -351,13 +354,44 @@ def parse_config(
         raise ConfigError(
             f"{source}:1: the config must be a mapping of keys, not {type(data).__name__}"
         )
+    if "cameras" not in data:
+        # a partial config layers on the built-in defaults: without cameras, the mock rig's
+        data = {**data, "cameras": _mock_cameras()}
     try:
         config = ServiceConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(_describe(exc, root, source)) from None
     if base_dir is not None:
         _resolve_paths(config, base_dir)
+        _check_files(config, root, source)
     return config
+
+
+def _check_files(config: ServiceConfig, root: yaml.Node | None, source: str) -> None:
+    """Every input file the config names exists: else one message naming the config file,
+    the line and the key (rather than a failure later, far from the config)."""
+    named: list[tuple[tuple[int | str, ...], Path | None]] = [
+        (("zenoh", "config_file"), config.zenoh.config_file),
+        (("calibration",), config.calibration),
+        (
+            ("denoiser", "model"),
+            config.denoiser.model
+            if config.denoiser.enabled and config.denoiser.kind == "onnx"
+            else None,
+        ),
+    ]
+    for i, cam in enumerate(config.cameras):
+        named.append((("cameras", i, "realsense", "advanced_json"), cam.realsense.advanced_json))
+        named.append((("cameras", i, "realsense", "file"), cam.realsense.file))
+    for loc, path in named:
+        if path is not None and not path.is_file():
+            line = _line_of(root, loc)
+            where = f"{source}:{line}" if line else source
+            key = ".".join(str(p) for p in loc)
+            raise ConfigError(
+                f"{where}: {key}: no such file {path}; fix the path (relative paths are taken "
+                "from the config file's folder)"
+            )
 
 
 def _resolve_paths(config: ServiceConfig, base_dir: Path) -> None:

@@ -53,8 +53,33 @@ def test_wrong_type_names_line_and_value():
 
 
 def test_missing_required_key_is_reported():
-    with pytest.raises(ConfigError, match=r"r.yaml:1: cameras: Field required"):
-        parse_config("rig: x\n", "r.yaml")
+    with pytest.raises(ConfigError, match=r"r.yaml:3: cameras.0.name: Field required"):
+        parse_config("rig: x\ncameras:\n  - {serial: '1'}\n", "r.yaml")
+
+
+def test_a_partial_config_layers_on_the_built_in_mock_rig(tmp_path):
+    path = tmp_path / "denoise.yaml"
+    path.write_text("denoiser:\n  kind: bilateral\nstats_interval_s: 2\n")
+    config = load_config(path)
+    assert config.denoiser.kind == "bilateral" and config.stats_interval_s == 2
+    default = default_mock_config()
+    assert config.cameras == default.cameras and config.rig == default.rig
+    assert config.zenoh == default.zenoh  # what the file does not set keeps its default
+
+
+def test_a_missing_file_named_in_a_config_names_the_config_line_and_key(tmp_path):
+    path = tmp_path / "rig.yaml"
+    path.write_text("rig: lab\ndenoiser:\n  enabled: true\n  model: models/absent.onnx\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    message = str(err.value)
+    assert message.startswith(f"{path}:4: denoiser.model: no such file {tmp_path / 'models/absent.onnx'}")  # fmt: skip
+    path.write_text("cameras:\n  - name: a\n    serial: '1'\n    backend: realsense\n    realsense:\n      advanced_json: hq.json\n")  # fmt: skip
+    with pytest.raises(ConfigError, match=rf"{path}:6: cameras.0.realsense.advanced_json: no such file"):  # fmt: skip
+        load_config(path)
+    # denoising off, or a classical filter: the model is not needed
+    path.write_text("denoiser:\n  enabled: false\n  model: absent.onnx\n")
+    assert load_config(path).denoiser.enabled is False
 
 
 def test_invalid_yaml_reports_the_line():
@@ -85,6 +110,8 @@ def test_rig_level_rules_are_checked():
 def test_relative_paths_resolve_against_the_config_folder(tmp_path):
     path = tmp_path / "rig.yaml"
     path.write_text("cameras: [{name: cam0, serial: '1'}]\ncalibration: calib/rig.yaml\n")
+    (tmp_path / "calib").mkdir()
+    (tmp_path / "calib" / "rig.yaml").write_text("cameras: {}\n")
     assert load_config(path).calibration == tmp_path / "calib" / "rig.yaml"
 
 
