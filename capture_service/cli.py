@@ -12,7 +12,6 @@ import sys
 import threading
 import time
 import traceback
-from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
@@ -21,7 +20,6 @@ from typing import Any
 from capture_service import __version__
 from capture_service.denoise import SHIPPED_MODEL
 from capture_service.errors import UserError
-from capture_service.stats import percentile
 
 log = logging.getLogger("capture_service")
 
@@ -378,7 +376,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_listen(args: argparse.Namespace) -> int:
-    from capture_service.client import CaptureClient, ImageMessage
+    from capture_service.client import CaptureClient
+    from capture_service.listen import ListenReport
 
     stopped = False
 
@@ -391,64 +390,19 @@ def cmd_listen(args: argparse.Namespace) -> int:
         connect=args.connect, listen=args.listen, zenoh_config=args.zenoh_config
     ) as client:
         stream = client.subscribe(args.key, buffer=256)
-        counts: dict[str, int] = defaultdict(int)
-        nbytes: dict[str, int] = defaultdict(int)
-        latencies: dict[str, list[float]] = defaultdict(list)
-        gaps: dict[str, int] = defaultdict(int)
-        last_frame: dict[str, int] = {}
+        report = ListenReport()
         start = last = time.monotonic()
         print(f"listening on {args.key} (Ctrl-C to stop)", flush=True)
         while not stopped and (args.duration is None or time.monotonic() - start < args.duration):
             msg = stream.get(timeout=0.1)
             if msg is not None:
-                counts[msg.key] += 1
-                if isinstance(msg, ImageMessage):
-                    nbytes[msg.key] += msg.image.nbytes
-                    latencies[msg.key].append(msg.latency_ms)
-                    frame = int(msg.meta["frame"])
-                    prev = last_frame.get(msg.key)
-                    if prev is not None and frame > prev + 1:
-                        gaps[msg.key] += frame - prev - 1
-                    last_frame[msg.key] = frame
+                report.add(msg)
             now = time.monotonic()
             if now - last >= args.interval:
-                _print_report(
-                    counts, nbytes, latencies, gaps, now - last, stream.dropped, stream.rejected
-                )
-                counts.clear()
-                nbytes.clear()
-                latencies.clear()
+                report.print_interval(stream.dropped, stream.rejected, now)
                 last = now
+        report.print_summary(stream.dropped, stream.rejected)
     return 0
-
-
-def _print_report(
-    counts: dict[str, int],
-    nbytes: dict[str, int],
-    latencies: dict[str, list[float]],
-    gaps: dict[str, int],
-    dt: float,
-    ring_dropped: int,
-    rejected: int,
-) -> None:
-    if not counts:
-        extra = f" ({rejected} skipped as malformed)" if rejected else ""
-        print(f"no messages{extra}", flush=True)
-        return
-    for key in sorted(counts):
-        lat = latencies.get(key, [])
-        p50 = percentile(lat, 50)
-        lat_txt = f"  latency p50 {p50:6.2f} ms  max {max(lat):6.2f} ms" if p50 is not None else ""
-        rate_mb = nbytes.get(key, 0) / dt / 1e6
-        print(
-            f"{key:45s} {counts[key] / dt:6.1f} Hz {rate_mb:7.1f} MB/s{lat_txt}  gaps {gaps.get(key, 0)}",
-            flush=True,
-        )
-    print(
-        f"-- dropped by this listener (slow consumer): {ring_dropped}; "
-        f"skipped as malformed: {rejected}",
-        flush=True,
-    )
 
 
 def cmd_view(args: argparse.Namespace) -> int:

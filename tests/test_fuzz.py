@@ -188,7 +188,7 @@ def test_the_viewer_skips_wrong_shapes_and_still_logs_a_valid_set(tmp_path: Path
 
 
 def _rate(listen_output: str, key: str) -> list[float]:
-    return [float(m) for m in re.findall(rf"^{re.escape(key)}\s+([\d.]+) Hz", listen_output, re.M)]
+    return [float(m) for m in re.findall(rf"^{re.escape(key)}\s+([\d.]+)\s", listen_output, re.M)]
 
 
 @pytest.mark.slow

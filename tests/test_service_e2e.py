@@ -180,16 +180,15 @@ def test_listen_command_prints_rates_of_a_running_service(service_process):
     )  # fmt: skip
     service.stop()
     assert result.returncode == 0, result.stderr
-    lines = [
-        line
-        for line in result.stdout.splitlines()
-        if line.startswith("capture/mock/cam1/depth/raw")
-    ]
-    assert len(lines) >= 2
+    out = result.stdout.splitlines()
+    lines = [line for line in out if line.startswith("capture/mock/cam1/depth/raw")]
+    assert len(lines) >= 3  # at least two intervals and the summary
     rates = [float(line.split()[1]) for line in lines[1:]]
     assert all(r > 10 for r in rates)  # frames flow; exact rates belong to benchmarks
-    assert "latency p50" in lines[-1]
-    assert not any(line.startswith("capture/mock/cam0") for line in result.stdout.splitlines())
+    assert any(line.startswith("summary over") for line in out)
+    assert all(line.split()[5] != "-" for line in lines)  # a host→pub latency for raw depth
+    assert "\x1b" not in result.stdout  # piped: plain lines
+    assert not any(line.startswith("capture/mock/cam0") for line in out)
 
 
 @pytest.mark.parametrize("flags", [[], ["--no-denoise"]], ids=["default", "no-denoise"])
