@@ -281,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    if not sys.stderr.isatty():
+        # the Rust libraries' loggers (Zenoh, Rerun) colour their lines unless told not to:
+        # none of that in log files and pipes
+        os.environ.setdefault("NO_COLOR", "1")
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     # --debug anywhere on the line, before or after the command (not after a bare "--")

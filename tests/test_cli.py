@@ -141,3 +141,14 @@ def test_run_attached_without_cameras_says_so():
         "capture-service: error: --attached: no RealSense camera attached (`capture-service "
         "devices` says more); run without --attached for the mock rig"
     ]
+
+
+def test_no_colour_codes_in_piped_output(tmp_path):
+    # Rerun's Rust logger warns about the footer-less .rrd; in a pipe it must not colour it
+    result = run_cli(
+        "run", "--duration", "2", "--no-denoise", "--listen", endpoint(free_port()),
+        "--rerun", f"save={tmp_path / 'run.rrd'}",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "write_footer" in result.stderr  # the line is there
+    assert "\x1b" not in result.stderr + result.stdout
