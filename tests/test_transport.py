@@ -234,5 +234,9 @@ def test_exposure_beyond_this_host_is_named(tmp_path):
     raw = tmp_path / "zenoh.json5"
     raw.write_text('{ mode: "peer" }')  # Zenoh's own defaults: every interface, multicast on
     warnings = exposure_warnings(build_config(ZenohConfig(), config_file=raw))
-    assert any("reachable from other hosts" in w for w in warnings)
+    # a peer's default: every interface, a random port (not the router's 7447)
+    assert "listening on tcp/[::]:0: reachable from other hosts" in warnings
+    assert not any("7447" in w for w in warnings)
     assert any("multicast scouting is on" in w for w in warnings)
+    # an empty list: no listener at all, so no warning about one
+    assert exposure_warnings(build_config(ZenohConfig(listen=[]))) == []

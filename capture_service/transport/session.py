@@ -70,13 +70,10 @@ def exposure_warnings(conf: zenoh.Config) -> list[str]:
     interfaces, and multicast scouting. A hand-written Zenoh config file can bring either."""
     warnings = []
     listen = json.loads(conf.get_json("listen/endpoints") or "null")
-    if isinstance(listen, dict):  # per-mode endpoints
-        listen = [ep for eps in listen.values() for ep in (eps or [])]
-    if not listen:
-        warnings.append(
-            "no listen endpoints are set, so Zenoh listens on every interface; "
-            "set listen/endpoints (e.g. tcp/127.0.0.1:7447) to keep it on this host"
-        )
+    if isinstance(listen, dict):  # per-mode endpoints (Zenoh's defaults): those of this mode
+        mode = json.loads(conf.get_json("mode") or '"peer"') or "peer"
+        listen = listen.get(mode) or []
+    # an empty list listens nowhere (measured with Zenoh 1.x: no socket); nothing to warn of
     for ep in listen or []:
         host = str(ep).split("/", 1)[-1].rsplit(":", 1)[0]
         if not host.startswith(_LOOPBACK_HOSTS):
