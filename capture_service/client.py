@@ -18,7 +18,6 @@ import json
 import logging
 import threading
 import time
-from collections import deque
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -27,6 +26,7 @@ from typing import Any
 import zenoh
 
 from capture_service.config import ZenohConfig
+from capture_service.queues import DropOldest
 from capture_service.transport.keys import DEFAULT_PREFIX
 from capture_service.transport.session import build_config, client_settings, open_session
 from capture_service.transport.wire import (
@@ -66,7 +66,7 @@ class Stream:
         self.dropped = 0  # messages pushed out of the ring by newer ones
         self.received = 0
         self._rejections = Rejections(log, f"subscription {key}")
-        self._ring: deque[zenoh.Sample] = deque(maxlen=buffer)
+        self._ring: DropOldest[zenoh.Sample] = DropOldest(buffer)
         self._cond = threading.Condition()
         self._closed = False
         self._sub = session.declare_subscriber(key, self._on_sample)
@@ -84,9 +84,8 @@ class Stream:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # runs on a Zenoh thread: keep it short, never block
         with self._cond:
-            if len(self._ring) == self._ring.maxlen:
+            if self._ring.push(sample):
                 self.dropped += 1
-            self._ring.append(sample)
             self.received += 1
             self._cond.notify()
 
@@ -110,7 +109,8 @@ class Stream:
                     if left is not None and left <= 0:
                         return None
                     self._cond.wait(left)
-                sample = self._ring.popleft()
+                sample = self._ring.pop()
+            assert sample is not None
             msg = self._decode(sample)
             if msg is not None:
                 return msg
@@ -118,8 +118,7 @@ class Stream:
     def latest(self) -> Message | None:
         """The newest buffered message that decodes (dropping older ones), or None."""
         with self._cond:
-            samples = list(self._ring)
-            self._ring.clear()
+            samples = self._ring.drain()
         while samples:
             msg = self._decode(samples.pop())
             if msg is not None:

@@ -15,6 +15,7 @@ from capture_service.config import ServiceConfig, dump_config
 from capture_service.denoise.factory import build_denoiser
 from capture_service.denoise.stage import DenoiseStage
 from capture_service.frames import CameraInfo, Frame, FrameSet
+from capture_service.queues import DropOldest
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
 from capture_service.stats import percentile
@@ -65,7 +66,7 @@ class CaptureService:
         self._stop = threading.Event()
         self._closing = False  # set once readers are stopped: the dispatcher drains and exits
         self._wake = threading.Condition()
-        self._queue: deque[FrameSet | _Late] = deque()
+        self._queue: DropOldest[FrameSet | _Late] = DropOldest(config.sync.queue_sets)
         self._sets_dropped = 0
         self._sets_published = 0
         self._sets_last = 0
@@ -230,10 +231,8 @@ class CaptureService:
     def _enqueue(self, item: FrameSet | _Late) -> None:
         # called from reader threads: never block
         with self._wake:
-            if len(self._queue) >= self.config.sync.queue_sets:
-                self._queue.popleft()
+            if self._queue.push(item):
                 self._sets_dropped += 1
-            self._queue.append(item)
             self._wake.notify()
 
     def _on_frame(self, frame: Frame) -> None:
@@ -272,8 +271,7 @@ class CaptureService:
                     if self._closing:
                         break
                     self._wake.wait(0.005)
-                items = list(self._queue)
-                self._queue.clear()
+                items = self._queue.drain()
             self.assembler.poll()
             for item in items:
                 try:

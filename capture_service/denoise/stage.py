@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from capture_service.frames import Frame, FrameSet
 from capture_service.priority import lower_this_thread
+from capture_service.queues import NewestWins
 from capture_service.stats import percentile
 
 log = logging.getLogger(__name__)
@@ -88,7 +89,7 @@ class DenoiseStage:
         self.denoiser = denoiser
         self._publish = publish
         self._cond = threading.Condition()
-        self._newest: FrameSet | None = None
+        self._newest: NewestWins[str, FrameSet] = NewestWins()  # one key: the rig
         self._stop = False
         self.stats = DenoiseStats()
         # several workers update the statistics and status() reads them from another thread
@@ -104,9 +105,8 @@ class DenoiseStage:
         """Offer the newest set (never blocks). An older set still waiting is skipped."""
         with self._cond, self._stats_lock:
             self.stats.sets_in += 1
-            if self._newest is not None:
+            if self._newest.offer("rig", fs):
                 self.stats.skipped += 1
-            self._newest = fs
             self._cond.notify()
 
     def close(self, timeout_s: float = 10.0) -> None:
@@ -122,12 +122,13 @@ class DenoiseStage:
         lower_this_thread(WORKER_NICE, "the denoise worker")
         while True:
             with self._cond:
-                while self._newest is None and not self._stop:
+                while not self._newest and not self._stop:
                     self._cond.wait()
                 if self._stop:
                     return
-                fs, self._newest = self._newest, None
-            assert fs is not None
+                taken = self._newest.take()
+            assert taken is not None
+            _, fs = taken
             for frame in fs.frames.values():
                 try:
                     self._denoise_frame(frame, fs)

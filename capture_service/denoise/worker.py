@@ -16,6 +16,7 @@ from typing import Any
 import zenoh
 
 from capture_service.denoise.runtime import Denoiser
+from capture_service.queues import NewestWins
 from capture_service.transport.wire import (
     Rejections,
     WireFormatError,
@@ -33,7 +34,7 @@ class DenoiseWorker:
         self.denoiser = denoiser
         self.prefix = prefix
         self._cond = threading.Condition()
-        self._newest: dict[str, zenoh.Sample] = {}  # by raw key
+        self._newest: NewestWins[str, zenoh.Sample] = NewestWins()  # by raw key
         self._stop = False
         self._publishers: dict[str, zenoh.Publisher] = {}
         self.received = 0
@@ -48,9 +49,8 @@ class DenoiseWorker:
         with self._cond:
             key = str(sample.key_expr)
             self.received += 1
-            if key in self._newest:
+            if self._newest.offer(key, sample):
                 self.skipped += 1
-            self._newest[key] = sample
             self._cond.notify()
 
     def _run(self) -> None:
@@ -60,8 +60,9 @@ class DenoiseWorker:
                     self._cond.wait()
                 if self._stop:
                     return
-                key = next(iter(self._newest))
-                sample = self._newest.pop(key)
+                taken = self._newest.take()
+            assert taken is not None
+            key, sample = taken
             try:
                 self._denoise(key, sample)
             except WireFormatError as exc:

@@ -23,6 +23,7 @@ import numpy.typing as npt
 from capture_service.config import ViewerConfig
 from capture_service.frames import Frame, FrameSet
 from capture_service.priority import lower_this_thread
+from capture_service.queues import DropOldest
 from capture_service.stats import percentile
 from capture_service.viewer import paths
 from capture_service.viewer.blueprint import rig_blueprint
@@ -125,7 +126,7 @@ class RigLogger:
             self.recording, spec, self.config, blueprint=self._blueprint()
         )
         self._cond = threading.Condition()
-        self._items: deque[_SetItem | _DenoisedItem] = deque()
+        self._items: DropOldest[_SetItem | _DenoisedItem] = DropOldest(self.config.queue_sets)
         self._infos_pending: dict[str, dict[str, Any]] = {}
         self._stats_pending: dict[str, Any] | None = None
         self._infos: dict[str, dict[str, Any]] = {}  # as logged
@@ -206,10 +207,8 @@ class RigLogger:
         with self._cond:
             if self._closing:
                 return False
-            if len(self._items) >= self.config.queue_sets:
-                self._items.popleft()
+            if self._items.push(item):
                 self.counters.dropped += 1
-            self._items.append(item)
             self._cond.notify()
         return True
 
@@ -277,7 +276,7 @@ class RigLogger:
                     self._cond.wait()
                 infos, self._infos_pending = self._infos_pending, {}
                 stats, self._stats_pending = self._stats_pending, None
-                item = self._items.popleft() if self._items else None
+                item = self._items.pop()
                 if item is None and not infos and stats is None and self._closing:
                     return
             for info in infos.values():

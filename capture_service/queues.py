@@ -1,0 +1,76 @@
+"""The two hand-offs between threads that never block the producer.
+
+Neither locks: each lives inside its owner's lock or condition, which guards it together with
+the owner's other state and does the waiting and waking.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Hashable
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+K = TypeVar("K", bound=Hashable)
+
+
+class DropOldest(Generic[T]):
+    """A FIFO of at most `capacity` items: pushing onto a full one drops the oldest (counted
+    in `dropped`), so a slow consumer loses old items, never blocks a fast producer."""
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be at least 1, got {capacity}")
+        self.capacity = capacity
+        self.dropped = 0
+        self._items: deque[T] = deque()
+
+    def push(self, item: T) -> bool:
+        """Append `item`; True when the oldest was dropped to make room."""
+        full = len(self._items) >= self.capacity
+        if full:
+            self._items.popleft()
+            self.dropped += 1
+        self._items.append(item)
+        return full
+
+    def pop(self) -> T | None:
+        """The oldest item, or None when empty."""
+        return self._items.popleft() if self._items else None
+
+    def drain(self) -> list[T]:
+        """Every item, oldest first, leaving it empty."""
+        items = list(self._items)
+        self._items.clear()
+        return items
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+class NewestWins(Generic[K, T]):
+    """One waiting item per key: offering a newer one replaces (skips, counted in `skipped`)
+    the one still waiting, so a slow consumer always gets the newest and never a backlog.
+    Keys are taken in the order they first became waiting."""
+
+    def __init__(self) -> None:
+        self.skipped = 0
+        self._waiting: dict[K, T] = {}
+
+    def offer(self, key: K, item: T) -> bool:
+        """Make `item` the one waiting for `key`; True when it replaced an older one."""
+        replaced = key in self._waiting
+        if replaced:
+            self.skipped += 1
+        self._waiting[key] = item
+        return replaced
+
+    def take(self) -> tuple[K, T] | None:
+        """The longest-waiting key and its (newest) item, or None when nothing waits."""
+        if not self._waiting:
+            return None
+        key = next(iter(self._waiting))
+        return key, self._waiting.pop(key)
+
+    def __len__(self) -> int:
+        return len(self._waiting)
