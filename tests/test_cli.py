@@ -64,13 +64,27 @@ def test_debug_anywhere_shows_the_traceback_and_keeps_the_exit_status(tmp_path, 
     assert "Traceback" in result.stderr and "absent.yaml" in result.stderr.splitlines()[-1]
 
 
-def test_devices_says_plainly_there_are_none():
+def attached_serials() -> list[str]:
+    """The RealSense cameras on this host: the tests below hold with or without them."""
+    from capture_service.sources.realsense.sdk import load_sdk
+
+    rs = load_sdk()
+    return [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+
+
+def test_devices_says_plainly_what_is_attached():
+    serials = attached_serials()
     result = run_cli("devices")
     assert result.returncode == 0
-    assert result.stdout.startswith("No RealSense camera attached (librealsense 2.")
-    assert "udev rules" in result.stdout and "mock rig" in result.stdout
+    if serials:
+        assert re.match(rf"{len(serials)} RealSense cameras? attached \(librealsense 2\.", result.stdout)  # fmt: skip
+        assert all(s in result.stdout for s in serials)
+    else:
+        assert result.stdout.startswith("No RealSense camera attached (librealsense 2.")
+        assert "udev rules" in result.stdout and "mock rig" in result.stdout
     as_json = run_cli("devices", "--json")
-    assert as_json.returncode == 0 and json.loads(as_json.stdout) == []
+    assert as_json.returncode == 0
+    assert sorted(d["serial"] for d in json.loads(as_json.stdout)) == sorted(serials)
 
 
 def test_record_explains_what_it_can_record(tmp_path):
@@ -80,7 +94,7 @@ def test_record_explains_what_it_can_record(tmp_path):
     assert result.returncode == 2 and "only .db3" in result.stderr
     result = run_cli("record", str(tmp_path / "a.db3"), "--serial", "123", "--raw-sdk")
     assert result.returncode == 2
-    assert "no RealSense with serial 123 is attached (attached: none)" in result.stderr
+    assert re.search(r"no RealSense with serial 123 is attached \(attached: [^)]*\)", result.stderr)  # fmt: skip
     assert "Traceback" not in result.stderr
 
 
@@ -135,6 +149,8 @@ def test_invalid_zenoh_config_file_is_one_line(tmp_path):
 
 
 def test_run_attached_without_cameras_says_so():
+    if attached_serials():
+        pytest.skip("cameras are attached here (test_realsense runs them)")
     result = run_cli("run", "--attached", "--duration", "1")
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
