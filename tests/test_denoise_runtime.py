@@ -1,19 +1,15 @@
-"""Export to ONNX with a model card, and the torch-free runtime that loads it."""
+"""Export to ONNX with a model card, and the round trip train -> export -> evaluate -> train
+(the runtime itself, on the shipped model, is in test_runtime.py: no torch needed)."""
 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
 from capture_service.cli import main  # noqa: E402
-from capture_service.denoise.runtime import Denoiser, choose_providers  # noqa: E402
-from capture_service.errors import ModelError  # noqa: E402
 from capture_service.training.export import save_checkpoint  # noqa: E402
 from capture_service.training.network import DenoiserNet  # noqa: E402
 
@@ -41,69 +37,11 @@ def test_export_writes_the_model_and_its_card(model_path):
     assert card["parameters"] > 0 and card["gmac_640x360"] > 0
 
 
-def test_runtime_denoises_z16_and_keeps_holes_holes(model_path):
-    den = Denoiser(model_path)
-    assert den.providers[-1] == "CPUExecutionProvider"
-    assert den.model_id.startswith("tiny@")
-    rng = np.random.default_rng(0)
-    depth = rng.integers(500, 4000, (360, 640), dtype=np.uint16)
-    depth[rng.random((360, 640)) < 0.6] = 0
-    out = den.denoise(depth, 0.001)
-    assert out.dtype == np.uint16 and out.shape == depth.shape
-    assert np.array_equal(out == 0, depth == 0)  # zero exactly where the input is zero
-    assert out[depth > 0].min() >= 200 and out.max() <= 8000  # the model's depth clip, in mm
-    odd = den.denoise(depth[:101, :203].copy(), 0.001)  # sizes that are not multiples of 8
-    assert odd.shape == (101, 203)
-
-
-def test_runtime_rejects_bad_input(model_path):
-    den = Denoiser(model_path)
-    with pytest.raises(ValueError, match="uint16"):
-        den.denoise(np.zeros((4, 4), np.float32), 0.001)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="NaN"):
-        den.denoise_metres(np.full((8, 8), np.nan, np.float32))
-    with pytest.raises(ValueError, match=r"\(N, 1, H, W\)"):
-        den.denoise_metres(np.zeros((2, 3, 8, 8), np.float32))
-
-
-def test_missing_truncated_or_mismatched_models_are_clear_errors(model_path, tmp_path):
-    with pytest.raises(ModelError, match="model file not found"):
-        Denoiser(tmp_path / "absent.onnx")
-    lonely = tmp_path / "lonely.onnx"
-    lonely.write_bytes(model_path.read_bytes())
-    with pytest.raises(ModelError, match="model card not found"):
-        Denoiser(lonely)
-    truncated = tmp_path / "cut.onnx"
-    truncated.write_bytes(model_path.read_bytes()[:1000])
-    truncated.with_suffix(".json").write_text(model_path.with_suffix(".json").read_text())
-    with pytest.raises(ModelError, match="does not match its model card"):
-        Denoiser(truncated)
-    with pytest.raises(ModelError, match="unknown execution provider"):
-        choose_providers(["gpu"])
-
-
-def test_unavailable_providers_fall_back_to_cpu():
-    assert choose_providers(["tensorrt", "cuda"])[-1] == "CPUExecutionProvider"
-
-
 def test_export_cli_reports_a_bad_checkpoint(tmp_path, capsys):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     assert main(["export", str(bad), "-o", str(tmp_path / "x.onnx")]) == 2
     assert "not a readable checkpoint" in capsys.readouterr().err
-
-
-def test_the_runtime_never_imports_torch(model_path):
-    code = (
-        "import sys\n"
-        "from capture_service.denoise.runtime import Denoiser\n"
-        "import numpy as np\n"
-        f"Denoiser({str(model_path)!r}).denoise(np.ones((16, 16), np.uint16) * 900, 0.001)\n"
-        "import capture_service.service, capture_service.cli\n"
-        "assert 'torch' not in sys.modules, 'torch was imported'\n"
-    )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
 
 
 def test_train_export_evaluate_round_trip(tmp_path, capsys):
