@@ -25,6 +25,8 @@ VARIANTS = {
     "P": "photometric",
     "P+D": "photometric,depth",
     "P+D+N": "photometric,depth,normal",
+    # not in the paper: the surface prior without the pull towards the noisy input
+    "P+N": "photometric,normal",
 }
 
 
@@ -50,7 +52,14 @@ def main() -> None:
                 terms=tuple(terms.split(",")), validate_every=max(1, args.steps // 3),
                 init=str(args.init),
             )  # fmt: skip
-            train(ckpt, settings)
+            # recorded as the equivalent command (the run's card names how to repeat it)
+            command = (
+                f"capture-service train -o {ckpt} --mode self-supervised --init {args.init} "
+                f"--steps {args.steps} --lr {args.lr:g} --threads {args.threads} "
+                f"--terms {terms} --validate-every {settings.validate_every}"
+                "  # run by benchmarks/ssl_ablation.py"
+            )
+            train(ckpt, settings, command=command)
         curve = json.loads(ckpt.with_name(ckpt.stem + ".curve.json").read_text())
         rows.append({
             "variant": name, "terms": terms, "curve": curve,

@@ -205,12 +205,15 @@ def train(
     resume: bool = False,
     time_limit_s: float | None = None,
     stop_at: int | None = None,
+    command: str | None = None,
 ) -> dict[str, Any]:
     """Train into the checkpoint `out` (resuming it with `resume`) until the run's total
     steps, or for at most `time_limit_s` seconds of this session, or up to step `stop_at`;
     the checkpoint is written in each case. Returns the run's history."""
     if s.mode not in MODES:
         raise UserError(f"unknown training mode {s.mode!r}; choose from {', '.join(MODES)}")
+    # what the run's record says it was: the command line, unless a caller names its own
+    command = command or shlex.join(["capture-service", *sys.argv[1:]])
     torch.set_num_threads(s.threads)
     bf16 = cpu_has_bf16() if s.bf16 is None else s.bf16
     state: dict[str, Any] | None = None
@@ -248,7 +251,7 @@ def train(
         else:
             model = DenoiserNet(s.ndf, s.form)
         history["runs"].append({
-            "mode": s.mode, "form": s.form, "command": shlex.join(["capture-service", *sys.argv[1:]]),
+            "mode": s.mode, "form": s.form, "command": command,
             "data": _describe_data(s), "settings": asdict(s) | {"bf16": bf16},
             "steps": 0, "wall_time_s": 0.0, "sessions": [],
         })  # fmt: skip
@@ -294,7 +297,7 @@ def train(
     progress = Progress(s.steps, step)
     session = {
         "from_step": step, "machine": _machine(), "started": time.strftime("%Y-%m-%d %H:%M"),
-        "command": shlex.join(["capture-service", *sys.argv[1:]]),
+        "command": command,
     }  # fmt: skip
     run["sessions"].append(session)
     session_start = time.perf_counter()
