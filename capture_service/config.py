@@ -187,8 +187,8 @@ class DenoiserConfig(_Model):
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
         description="bf16 (engine openvino, on CPUs with AMX or AVX-512 BF16). For the "
-        "shipped model no faster than fp32 and less accurate (held-out MAE 9.8 -> 10.4 mm, "
-        "normal error 16.3 -> 19.3 degrees). On other CPUs it runs fp32, with a warning.",
+        "shipped model no faster than fp32 and less accurate (held-out MAE 9.4 -> 10.1 mm, "
+        "normal error 15.2 -> 18.3 degrees). On other CPUs it runs fp32, with a warning.",
     )
     providers: list[str] = Field(
         default_factory=lambda: ["cpu"],
