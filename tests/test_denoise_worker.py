@@ -67,16 +67,19 @@ def test_the_workers_output_reaches_subscribers_of_the_service_endpoint(service_
         "denoise", "--engine", engine, "--connect", endpoint(port), "--duration", "40"
     )
     plain_count = 0
+    in_shm: dict[str, list[bool]] = {"raw": [], "denoised": []}
 
-    def count(_: zenoh.Sample) -> None:
+    def count(sample: zenoh.Sample) -> None:
         nonlocal plain_count
-        plain_count += 1
+        stage = str(sample.key_expr).rsplit("/", 1)[-1]
+        in_shm[stage].append(sample.payload.as_shm() is not None)
+        plain_count += stage == "denoised"
 
     with CaptureClient(connect=[endpoint(port)]) as client:
         seen = Denoised(client)
         peer = _plain_peer(port)
         try:
-            sub = peer.declare_subscriber("capture/mock/*/depth/denoised", count)
+            sub = peer.declare_subscriber("capture/mock/*/depth/*", count)
             assert wait_until(seen.enough, 40, interval=0.02), worker.output[-2000:]
             assert wait_until(lambda: plain_count >= 4, 10), "a plain Zenoh peer got nothing"
             sub.undeclare()
@@ -84,6 +87,9 @@ def test_the_workers_output_reaches_subscribers_of_the_service_endpoint(service_
             peer.close()
     worker.stop()
     service.stop()
+    # both ends local: Zenoh hands the frames over in shared memory, the worker's too (it
+    # published as a client of the service, which forwarded them)
+    assert sum(in_shm["raw"]) > 0.9 * len(in_shm["raw"]) and sum(in_shm["denoised"]) >= 2
     assert worker.proc.returncode == 0 and "denoise worker stopped" in worker.output
     ran_on = "on OpenVINO CPU (fp32)" if engine == "openvino" else "on CPUExecutionProvider"
     assert ran_on in worker.output
