@@ -122,7 +122,11 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, service_process, 
     statuses = [m.data for m in collector.json if m.key == "capture/mock/status"]
     d = statuses[-1]["denoiser"]
     # the last status may have gone out before the last frames were done
-    assert d["enabled"] is True and max(m["denoiser"]["frames_done"] for m in statuses) > 0 and d["model"].startswith(MODEL_ID)
+    assert (
+        d["enabled"] is True
+        and max(m["denoiser"]["frames_done"] for m in statuses) > 0
+        and d["model"].startswith(MODEL_ID)
+    )
     if "openvino" in engine:
         # fp32 only where the CPU has no bf16 arithmetic
         (label,) = d["providers"]
