@@ -1,0 +1,1 @@
+"""Synchronised recordings on disk: a crash-safe writer and a reader (docs/recording-format.md)."""

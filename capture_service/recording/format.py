@@ -1,0 +1,563 @@
+"""The on-disk format of synchronised recordings (docs/recording-format.md).
+
+A recording folder holds `session.json`, an optional `calibration.yaml`, the index `sets.jsonl`
+and one `seg-NNNN/` folder of PNG images per recording run. The writer only ever creates files
+under temporary names and renames them into place, and it appends a set's index line only after
+every image of the set exists, so a killed writer leaves a recording whose every indexed set loads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from capture_service.errors import UserError
+from capture_service.frames import FrameSet
+from capture_service.stats import percentile
+
+FORMAT = "capture-service/recording/1"
+
+SESSION = "session.json"
+CALIBRATION = "calibration.yaml"
+INDEX = "sets.jsonl"
+SEGMENT = "segment.json"
+TMP_SUFFIX = ".tmp"
+
+_SEGMENT_DIR = re.compile(r"seg-(\d+)")
+# the config's KEY_CHUNK: camera names become parts of file names
+_CAMERA_NAME = re.compile(r"[A-Za-z0-9_\-]+")
+# Level 1 with the RLE strategy and the SUB filter: what OpenCV writes given no parameters, pinned,
+# because naming a level alone switches to zlib's default strategy. On a real D415 depth frame
+# 1.8x faster than level 1 alone at the same size (2.9x on noisy IR). IMWRITE_PNG_FILTER is newer than
+# the oldest OpenCV we accept (4.9).
+_PNG_PARAMS = [
+    cv2.IMWRITE_PNG_COMPRESSION,
+    1,
+    cv2.IMWRITE_PNG_STRATEGY,
+    cv2.IMWRITE_PNG_STRATEGY_RLE,
+]
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+    _PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+# the writer sets these session keys itself
+_RESERVED = ("format", "created")
+
+ImageSet = dict[
+    str, tuple[npt.NDArray[np.uint16], npt.NDArray[np.uint8], npt.NDArray[np.uint16] | None]
+]
+
+
+class RecordingError(UserError):
+    """A recording folder or file that cannot be read or written as a recording."""
+
+
+def _now_iso() -> str:
+    # local time with its UTC offset: what an operator reads, still unambiguous
+    return datetime.now().astimezone().isoformat(timespec="milliseconds")
+
+
+def _fsync_dir(path: Path) -> None:
+    """Make the entries (creations, renames) of a folder durable; a no-op where folders can't be opened."""
+    if os.name != "posix":
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_atomic(path: Path, data: bytes, durable: bool) -> None:
+    """Write `path` under a temporary name and rename it into place: readers see all of it or none."""
+    tmp = path.with_name(path.name + TMP_SUFFIX)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise
+
+
+def _read_at(fd: int, pos: int, n: int) -> bytes:
+    os.lseek(fd, pos, os.SEEK_SET)
+    chunks = []
+    while n > 0:
+        chunk = os.read(fd, n)
+        if not chunk:
+            break
+        chunks.append(chunk)
+        n -= len(chunk)
+    return b"".join(chunks)
+
+
+def _is_json(line: bytes) -> bool:
+    try:
+        json.loads(line)
+    except ValueError:  # JSONDecodeError and UnicodeDecodeError both are
+        return False
+    return True
+
+
+def _intact_length(fd: int) -> int:
+    """Length of the index without a torn last line (what a crash mid-append leaves)."""
+    size = os.fstat(fd).st_size
+    pos, data = size, b""
+    while pos > 0:
+        step = min(1 << 16, pos)
+        pos -= step
+        data = _read_at(fd, pos, step) + data
+        last_nl = data.rfind(b"\n")
+        if last_nl < 0:
+            continue
+        prev_nl = data.rfind(b"\n", 0, last_nl)
+        if prev_nl < 0 and pos > 0:
+            continue  # the last complete line starts further back
+        if _is_json(data[prev_nl + 1 : last_nl]):
+            return pos + last_nl + 1
+        return pos + prev_nl + 1
+    return 0
+
+
+def _segment_numbers(folder: Path) -> list[int]:
+    numbers = []
+    for entry in folder.iterdir():
+        m = _SEGMENT_DIR.fullmatch(entry.name)
+        if m and entry.is_dir():
+            numbers.append(int(m.group(1)))
+    return sorted(numbers)
+
+
+def _read_session(folder: Path) -> dict[str, Any]:
+    path = folder / SESSION
+    try:
+        session = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RecordingError(
+            f"{folder} is not a recording: it has no {SESSION}; name a folder the recorder wrote"
+        ) from None
+    except (OSError, ValueError) as e:
+        raise RecordingError(
+            f"{path}: cannot be read as JSON ({e}); restore it from a backup of the recording"
+        ) from None
+    if not isinstance(session, dict):
+        raise RecordingError(f"{path}: must be a JSON object; restore it from a backup")
+    if session.get("format") != FORMAT:
+        raise RecordingError(
+            f"{path}: format {session.get('format')!r} is not {FORMAT!r}; read it with the "
+            "capture-service version that wrote it"
+        )
+    return session
+
+
+class RecordingWriter:
+    """Appends synchronised sets to a recording folder; a folder holding a recording is resumed."""
+
+    def __init__(
+        self,
+        folder: Path,
+        session: dict[str, Any],
+        calibration_yaml: str | None = None,
+        fsync_every_s: float = 1.0,
+        allow_partial: bool = False,
+        encoders: int = 2,
+        encoder_setup: Callable[[], object] | None = None,
+    ) -> None:
+        self.folder = Path(folder)
+        self.allow_partial = allow_partial
+        # encoder_setup runs in each encoding thread first (the recorder lowers their priority)
+        self._pool = ThreadPoolExecutor(
+            max_workers=max(1, encoders), thread_name_prefix="png", initializer=encoder_setup
+        )
+        self.fsync_every_s = fsync_every_s
+        session = {k: v for k, v in session.items() if k not in _RESERVED}
+        # fail on an unserialisable session before anything is created
+        json.dumps(session)
+        self._fd: int | None = None
+        self._sets_written = 0
+        self._last_set_id = -1
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if (self.folder / SESSION).exists():
+            _read_session(self.folder)  # resume only a recording of this format
+        else:
+            self._create(session, calibration_yaml)
+
+        fd = os.open(
+            self.folder / INDEX,
+            os.O_RDWR | os.O_APPEND | os.O_CREAT | getattr(os, "O_BINARY", 0),
+            0o644,
+        )
+        try:
+            self._lock(fd)
+            # a crash mid-append leaves a torn last line: the next line appended would turn it
+            # into a malformed line in the middle, which readers refuse
+            intact = _intact_length(fd)
+            if intact < os.fstat(fd).st_size:
+                os.ftruncate(fd, intact)
+            self._index_size = intact
+            self._segment, self._segment_dir = self._new_segment(session, calibration_yaml)
+            os.fsync(fd)
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+        self._last_sync = time.monotonic()
+
+    def _create(self, session: dict[str, Any], calibration_yaml: str | None) -> None:
+        leftovers = [p.name for p in self.folder.iterdir() if not p.name.endswith(TMP_SUFFIX)]
+        if leftovers:
+            raise RecordingError(
+                f"{self.folder} is not empty and holds no recording ({SESSION} is missing); "
+                "record into a new or empty folder"
+            )
+        doc = {"format": FORMAT, **session, "created": _now_iso()}
+        _write_atomic(self.folder / SESSION, _json_bytes(doc, indent=2), durable=True)
+        if calibration_yaml is not None:
+            _write_atomic(self.folder / CALIBRATION, calibration_yaml.encode(), durable=True)
+        _fsync_dir(self.folder)
+
+    def _lock(self, fd: int) -> None:
+        try:
+            import fcntl
+        except ImportError:  # not on POSIX: no lock, one writer per folder is the operator's job
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RecordingError(
+                f"{self.folder}: another writer is recording into it; stop it or record into "
+                "another folder"
+            ) from None
+
+    def _new_segment(
+        self, session: dict[str, Any], calibration_yaml: str | None
+    ) -> tuple[int, Path]:
+        numbers = _segment_numbers(self.folder)
+        n = (numbers[-1] if numbers else 0) + 1
+        seg_dir = self.folder / f"seg-{n:04d}"
+        seg_dir.mkdir()  # never into an existing folder (the index lock keeps writers apart)
+        doc = {"segment": n, "started": _now_iso(), "session": session}
+        _write_atomic(seg_dir / SEGMENT, _json_bytes(doc, indent=2), durable=True)
+        top = self.folder / CALIBRATION
+        if calibration_yaml is not None and (
+            not top.exists() or top.read_text(encoding="utf-8") != calibration_yaml
+        ):
+            # a resumed run with another calibration: the first stays, this one is documented
+            _write_atomic(seg_dir / CALIBRATION, calibration_yaml.encode(), durable=True)
+        _fsync_dir(seg_dir)
+        _fsync_dir(self.folder)
+        return n, seg_dir
+
+    @property
+    def segment(self) -> int:
+        return self._segment
+
+    @property
+    def sets_written(self) -> int:
+        return self._sets_written
+
+    def write_set(self, fs: FrameSet) -> int:
+        """Write one set's images, then its index line; the bytes written (0: partial, skipped)."""
+        if self._fd is None:
+            raise ValueError(f"recording {self.folder} is closed")
+        if fs.missing and not self.allow_partial:
+            return 0
+        if fs.set_id <= self._last_set_id:
+            # its file names would replace the images of an indexed set
+            raise ValueError(
+                f"set {fs.set_id} after set {self._last_set_id}: set ids must increase "
+                "within a segment; open a new RecordingWriter after restarting the sync"
+            )
+        seg = self._segment_dir.name
+        written: list[Path] = []
+        cameras: dict[str, Any] = {}
+        n_bytes = 0
+        try:
+            jobs: list[tuple[str, str, npt.NDArray[Any]]] = []
+            for name, frame in fs.frames.items():
+                if not _CAMERA_NAME.fullmatch(name):
+                    raise ValueError(f"camera name {name!r} must match {_CAMERA_NAME.pattern}")
+                jobs += [(name, "depth", frame.depth), (name, "ir", frame.ir)]
+                if frame.truth is not None:
+                    jobs.append((name, "truth", frame.truth))
+            for name, kind, img in jobs:
+                _check_image(name, kind, img)
+            # PNG encoding is most of the cost and OpenCV releases the GIL while it runs: the
+            # images of one set are encoded side by side
+            encoded = dict(zip(
+                [(name, kind) for name, kind, _ in jobs],
+                self._pool.map(lambda job: cv2.imencode(".png", job[2], _PNG_PARAMS), jobs),
+                strict=True,
+            ))  # fmt: skip
+            for name, frame in fs.frames.items():
+                stem = f"{fs.set_id:08d}_{name}"
+                rel: dict[str, str | None] = {"truth": None}
+                for kind in ("depth", "ir", "truth"):
+                    if (name, kind) not in encoded:
+                        continue
+                    ok, buf = encoded[(name, kind)]
+                    if not ok:
+                        raise ValueError(f"camera {name}: the {kind} image cannot be PNG-encoded")
+                    path = self._segment_dir / f"{stem}_{kind}.png"
+                    _write_atomic(path, buf.tobytes(), durable=False)
+                    written.append(path)
+                    n_bytes += len(buf)
+                    rel[kind] = f"{seg}/{path.name}"
+                # int()/float(): sources may hand numpy scalars, which json refuses
+                cameras[name] = {
+                    "frame": int(frame.frame_number),
+                    "t_device_ns": int(frame.t_device_ns),
+                    "t_global_ns": int(frame.t_global_ns),
+                    "t_host_ns": int(frame.t_host_ns),
+                    "depth_scale": float(frame.depth_scale),
+                    "depth": rel["depth"],
+                    "ir": rel["ir"],
+                    "truth": rel["truth"],
+                }
+            entry = {
+                "segment": self._segment,
+                "set": int(fs.set_id),
+                "t_sync_ns": int(fs.t_sync_ns),
+                "skew_ns": int(fs.skew_ns),
+                "partial": bool(fs.missing),
+                "missing": list(fs.missing),
+                "cameras": cameras,
+            }
+            n_bytes += self._append(_json_bytes(entry) + b"\n")
+        except BaseException:
+            # images no line refers to: nobody would ever read or delete them
+            for path in written:
+                with contextlib.suppress(OSError):
+                    path.unlink()
+            raise
+        self._last_set_id = fs.set_id
+        self._sets_written += 1
+        if time.monotonic() - self._last_sync >= self.fsync_every_s:
+            self._sync()
+        return n_bytes
+
+    def _append(self, line: bytes) -> int:
+        assert self._fd is not None
+        view = memoryview(line)
+        try:
+            while view:
+                view = view[os.write(self._fd, view) :]
+        except BaseException:
+            # a short write (disk full) would leave a torn line for the next one to follow
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self._index_size)
+            raise
+        self._index_size += len(line)
+        return len(line)
+
+    def _sync(self) -> None:
+        assert self._fd is not None
+        _fsync_dir(self._segment_dir)
+        os.fsync(self._fd)
+        self._last_sync = time.monotonic()
+
+    def flush(self) -> None:
+        """Make every set written so far durable in the index."""
+        if self._fd is not None:
+            self._sync()
+
+    def close(self) -> None:
+        if self._fd is None:
+            return
+        fd = self._fd
+        try:
+            self._sync()
+        finally:
+            self._fd = None
+            os.close(fd)  # releases the lock
+            self._pool.shutdown(wait=True)
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def _json_bytes(doc: Any, indent: int | None = None) -> bytes:
+    if indent is None:
+        return json.dumps(doc, separators=(",", ":")).encode()
+    return (json.dumps(doc, indent=indent) + "\n").encode()
+
+
+def _check_image(camera: str, kind: str, img: npt.NDArray[Any]) -> None:
+    dtype = np.uint8 if kind == "ir" else np.uint16
+    if img.dtype != dtype or img.ndim != 2:
+        raise ValueError(
+            f"camera {camera}: the {kind} image must be (H, W) {np.dtype(dtype)}, "
+            f"got {img.dtype} {img.shape}"
+        )
+
+
+@dataclass
+class RecordedSet:
+    """One set of the index; `load()` reads its images."""
+
+    segment: int
+    set_id: int
+    t_sync_ns: int
+    skew_ns: int
+    partial: bool
+    missing: list[str]
+    cameras: dict[str, dict[str, Any]]  # the index line's "cameras"
+    folder: Path  # the recording's folder, which the image paths are relative to
+
+    def load(self) -> ImageSet:
+        """Per camera (depth uint16, ir uint8, truth uint16 or None)."""
+        out: ImageSet = {}
+        for name, cam in self.cameras.items():
+            depth = self._image(cam.get("depth"), np.uint16)
+            ir = self._image(cam.get("ir"), np.uint8)
+            truth = None if cam.get("truth") is None else self._image(cam["truth"], np.uint16)
+            out[name] = (depth, ir, truth)
+        return out
+
+    def _image(self, rel: Any, dtype: type[np.generic]) -> npt.NDArray[Any]:
+        if not isinstance(rel, str) or not rel:
+            raise RecordingError(
+                f"{self.folder / INDEX}: set {self.set_id} names no image path ({rel!r}); "
+                "the index is damaged, restore it from a backup"
+            )
+        path = self.folder / rel
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise RecordingError(
+                f"{path}: missing or not a readable image (set {self.set_id}); restore the "
+                "file, or skip the set"
+            )
+        if img.dtype != dtype or img.ndim != 2:
+            raise RecordingError(
+                f"{path}: a {img.dtype} {img.shape} image where (H, W) {np.dtype(dtype)} is "
+                "expected; restore the file, or skip the set"
+            )
+        return img
+
+
+class RecordingReader:
+    """Reads a recording folder: its session, calibration and sets."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        self.session = _read_session(self.folder)
+        cal = self.folder / CALIBRATION
+        self.calibration_yaml: str | None = (
+            cal.read_text(encoding="utf-8") if cal.exists() else None
+        )
+
+    def sets(self) -> Iterator[RecordedSet]:
+        """The indexed sets in file order; a torn last line (a crash mid-append) is left out."""
+        path = self.folder / INDEX
+        if not path.exists():
+            return
+        with open(path, "rb") as f:
+            number, line = 0, f.readline()
+            while line:
+                number += 1
+                following = f.readline()
+                last = not following
+                if last and not line.endswith(b"\n"):
+                    return
+                try:
+                    doc = json.loads(line)
+                except ValueError:
+                    if last:
+                        return
+                    raise RecordingError(
+                        f"{path}:{number}: line {number} is not valid JSON; the index is damaged, "
+                        "restore it from a backup or delete the line"
+                    ) from None
+                yield self._parse(doc, path, number)
+                line = following
+
+    def _parse(self, doc: Any, path: Path, number: int) -> RecordedSet:
+        def bad(what: str) -> RecordingError:
+            return RecordingError(
+                f"{path}:{number}: line {number} {what}; the index is damaged, restore it from a "
+                "backup or delete the line"
+            )
+
+        if not isinstance(doc, dict):
+            raise bad("is not a JSON object")
+        for key, kind in (
+            ("segment", int),
+            ("set", int),
+            ("t_sync_ns", int),
+            ("skew_ns", int),
+            ("partial", bool),
+            ("missing", list),
+            ("cameras", dict),
+        ):
+            value = doc.get(key)
+            # bool is an int in Python; a counter that is true/false is damage
+            if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+                raise bad(f"has no {kind.__name__} {key!r}")
+        for name, cam in doc["cameras"].items():
+            if not isinstance(cam, dict):
+                raise bad(f"camera {name!r} is not a JSON object")
+        return RecordedSet(
+            segment=doc["segment"],
+            set_id=doc["set"],
+            t_sync_ns=doc["t_sync_ns"],
+            skew_ns=doc["skew_ns"],
+            partial=doc["partial"],
+            missing=doc["missing"],
+            cameras=doc["cameras"],
+            folder=self.folder,
+        )
+
+    def info(self) -> dict[str, Any]:
+        """Summary: sets, segments, cameras, duration, partial sets, size on disk, skew."""
+        count = partial = 0
+        first = last = None
+        cameras: set[str] = set()
+        skews: list[int] = []
+        for s in self.sets():
+            count += 1
+            partial += s.partial
+            first = s.t_sync_ns if first is None else first
+            last = s.t_sync_ns
+            cameras.update(s.cameras)
+            skews.append(s.skew_ns)
+        size = 0
+        for root, _dirs, files in os.walk(self.folder):
+            for name in files:
+                with contextlib.suppress(OSError):  # a temporary file renamed meanwhile
+                    size += os.stat(os.path.join(root, name)).st_size
+        return {
+            "sets": count,
+            "segments": len(_segment_numbers(self.folder)),
+            "cameras": sorted(cameras),
+            "duration_s": (last - first) / 1e9 if first is not None and last is not None else 0.0,
+            "partial": partial,
+            "size_bytes": size,
+            "skew_ns_p50": round(percentile(skews, 50) or 0),
+            "skew_ns_max": max(skews) if skews else 0,
+        }
