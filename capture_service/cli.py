@@ -87,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-denoise", action="store_true", help="publish raw depth only (no depth/denoised)"
     )
     run.add_argument(
+        "--record", type=Path, metavar="DIR",
+        help="also record the synchronised sets into DIR (docs/recording-format.md)",
+    )  # fmt: skip
+    run.add_argument(
         "--rerun",
         metavar="MODE",
         help="live view in Rerun: spawn[=PORT], connect[=URL], serve[=PORT], save=PATH or none "
@@ -142,20 +146,31 @@ def build_parser() -> argparse.ArgumentParser:
     devices.set_defaults(handler=cmd_devices)
 
     record = sub.add_parser(
-        "record", help="record a camera's raw SDK stream (.db3) for the realsense-playback source"
+        "record",
+        help="record synchronised sets into a folder (`record info DIR` describes one); "
+        "--raw-sdk: one camera's librealsense stream (.db3)",
     )
-    record.add_argument("output", type=Path, metavar="OUT.db3", help="the recording to write")
+    record.add_argument(
+        "output", type=Path, metavar="DIR",
+        help="the recording's folder (resumed if it exists), or `info`; with --raw-sdk OUT.db3",
+    )  # fmt: skip
+    record.add_argument("folder", type=Path, nargs="?", help="after `info`: the recording")
     record.add_argument(
         "--raw-sdk",
         action="store_true",
-        help="record librealsense's own stream of one camera (the only kind of recording yet)",
+        help="record librealsense's own stream of one camera (for the realsense-playback source)",
     )
-    which = record.add_mutually_exclusive_group(required=True)
-    which.add_argument("--serial", help="the camera's serial (default settings)")
-    which.add_argument("--camera", metavar="NAME", help="a camera of --config, with its settings")
+    which = record.add_mutually_exclusive_group()
+    which.add_argument("--serial", help="--raw-sdk: the camera's serial (default settings)")
+    which.add_argument("--camera", metavar="NAME", help="--raw-sdk: a camera of --config")
     record.add_argument("--config", type=Path, metavar="FILE", help="service config (YAML)")
     record.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    record.add_argument("--overwrite", action="store_true", help="replace OUT.db3 if it exists")
+    record.add_argument("--every", type=int, metavar="N", help="record one set in N")
+    record.add_argument("--max-gb", type=float, metavar="G", help="stop after G GB")
+    record.add_argument("--min-free-gb", type=float, metavar="G", help="keep G GB free (1)")
+    record.add_argument("--allow-partial", action="store_true", help="also sets missing a camera")
+    record.add_argument("--overwrite", action="store_true", help="--raw-sdk: replace OUT.db3")
+    _add_zenoh_flags(record, "tcp/127.0.0.1:7447")
     record.set_defaults(handler=cmd_record)
 
     denoise = sub.add_parser(
@@ -331,8 +346,6 @@ def _install_stop_handlers(stop: Any) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from capture_service.config import default_mock_config, load_config
-    from capture_service.service import CaptureService
-    from capture_service.viewer.sink import parse_spec
 
     if args.config:
         config = load_config(args.config)
@@ -359,7 +372,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         config.denoiser.model = args.denoise
     if args.no_denoise:
         config.denoiser.enabled = False
-    rerun = parse_spec(args.rerun) if args.rerun is not None else None
+    if args.record is not None:
+        config.recorder.enabled, config.recorder.directory = True, args.record
+    return _run_service(config, args)
+
+
+def _run_service(config: Any, args: argparse.Namespace) -> int:
+    from capture_service.service import CaptureService
+    from capture_service.viewer.sink import parse_spec
+
+    rerun = parse_spec(args.rerun) if getattr(args, "rerun", None) is not None else None
     # once the config holds, at once: the model's warm-up and the first frames take seconds
     log.info("capture-service %s starting: %s rig %r, %d cameras", __version__,
              config.cameras[0].backend, config.rig, len(config.cameras))  # fmt: skip
@@ -455,14 +477,13 @@ def cmd_devices(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
+    if not args.raw_sdk:
+        return _record_sets(args)
+    if args.serial is None and args.camera is None:
+        raise UserError("record --raw-sdk needs --serial S or --camera NAME (with --config)")
     from capture_service.config import CameraConfig, load_config
     from capture_service.sources.realsense.record import record_raw
 
-    if not args.raw_sdk:
-        raise UserError(
-            "recording synchronised sets is not available yet; "
-            "`record --raw-sdk OUT.db3 --serial S` records one camera's SDK stream"
-        )
     if args.camera:
         if args.config is None:
             raise UserError("--camera needs --config (the file that defines the camera)")
@@ -488,6 +509,48 @@ def cmd_record(args: argparse.Namespace) -> int:
         f"{result.serial} in {result.seconds:.1f} s; play it with backend realsense-playback"
     )
     return 0
+
+
+def _record_sets(args: argparse.Namespace) -> int:
+    from capture_service.config import default_mock_config, load_config
+
+    if str(args.output) == "info":
+        if args.folder is None:
+            raise UserError("record info needs the recording's folder: record info DIR")
+        from capture_service.recording.format import RecordingReader
+
+        info = RecordingReader(args.folder).info()
+        print(json.dumps(info, indent=2))
+        return 0
+    if args.folder is not None:
+        raise UserError(f"record takes one folder; {args.folder} is one too many")
+    if args.serial or args.camera:
+        raise UserError("--serial and --camera are for record --raw-sdk")
+    from pydantic import ValidationError
+
+    from capture_service.config import RecorderConfig
+
+    config = load_config(args.config) if args.config else default_mock_config()
+    flags = {"every": args.every, "max_gb": args.max_gb, "min_free_gb": args.min_free_gb}
+    update = {k: v for k, v in flags.items() if v is not None}
+    update |= {"enabled": True, "directory": args.output}
+    update["allow_partial"] = config.recorder.allow_partial or args.allow_partial
+    try:
+        config.recorder = RecorderConfig.model_validate(config.recorder.model_dump() | update)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise UserError(f"record --{str(err['loc'][0]).replace('_', '-')}: {err['msg']}") from None
+    try:  # the command's whole purpose: a folder it cannot write is bad input
+        args.output.mkdir(parents=True, exist_ok=True)
+        probe = args.output / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UserError(f"cannot record to {args.output}: {exc.strerror or exc}; pick a writable folder") from None  # fmt: skip
+    # training sets are raw: the denoiser stays off unless the config asks for it
+    if args.config is None:
+        config.denoiser.enabled = False
+    return _run_service(config, args)
 
 
 def cmd_denoise(args: argparse.Namespace) -> int:

@@ -211,8 +211,21 @@ class DenoiserConfig(_Model):
 
 
 class RecorderConfig(_Model):
-    enabled: bool = False
-    directory: Path = Path("recordings")
+    """Recording synchronised sets (`run --record DIR`, `record DIR`; docs/recording-format.md)."""
+
+    enabled: bool = Field(False, description="Record while running.")
+    directory: Path = Field(
+        Path("recordings"), description="The recording's folder (resumed, never overwritten)."
+    )
+    every: int = Field(1, ge=1, description="Record one set in this many (by set id).")
+    allow_partial: bool = Field(False, description="Also record sets that miss a camera.")
+    queue_sets: int = Field(
+        16, ge=1, description="Sets waiting for the disk; beyond, the oldest is dropped, counted."
+    )
+    min_free_gb: float = Field(
+        1.0, ge=0, description="Stop recording (cleanly) when the disk has less free space."
+    )
+    max_gb: float | None = Field(None, gt=0, description="Stop recording after this much data.")
 
 
 class ViewerConfig(_Model):

@@ -16,6 +16,7 @@ from capture_service.denoise.factory import build_denoiser
 from capture_service.denoise.stage import DenoiseStage
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.queues import DropOldest
+from capture_service.recording.recorder import Recorder
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
 from capture_service.stats import percentile
@@ -79,6 +80,8 @@ class CaptureService:
         self.session: Any = None
         self.publisher: RigPublisher | None = None
         self.denoise: DenoiseStage | None = None
+        self.recorder: Recorder | None = None
+        self._recorder_error: str | None = None
         self.viewer: Any = None  # a viewer.rerun_log.RigLogger while logging to Rerun
         self.viewer_status: dict[str, Any] | None = None
         self.assembler = SyncAssembler(
@@ -131,6 +134,13 @@ class CaptureService:
             self.denoise = DenoiseStage(
                 denoiser, self._publish_denoised, workers=self.config.denoiser.workers
             )
+        if self.config.recorder.enabled:
+            try:
+                self.recorder = self._start_recorder(infos)
+            except OSError as exc:  # the service publishes on without recording
+                folder = self.config.recorder.directory
+                self._recorder_error = f"cannot record to {folder}: {exc.strerror or exc}"
+                log.error("recording stopped: %s; publishing goes on", self._recorder_error)
         self._started_ns = time.monotonic_ns()
         self.readers = [CameraReader(s, self._on_frame, self._on_state) for s in sources]
         dispatcher = threading.Thread(target=self._dispatch, name="dispatch", daemon=True)
@@ -199,6 +209,8 @@ class CaptureService:
             thread.join(10.0)
         if self.denoise is not None:
             self.denoise.close()
+        if self.recorder is not None:
+            self.recorder.close()
         viewer = self.viewer
         self._close_viewer()
         # the logger's final counters (after its queue was drained), for callers and benchmarks
@@ -225,6 +237,34 @@ class CaptureService:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _recorder_status(self) -> dict[str, Any]:
+        if self.recorder is not None:
+            return self.recorder.status()
+        if self._recorder_error is not None:
+            folder = str(self.config.recorder.directory)
+            return {"state": "failed", "folder": folder, "error": self._recorder_error}
+        return {"state": "off"}
+
+    def _start_recorder(self, infos: list[CameraInfo]) -> Recorder:
+        from capture_service.calibration import builtin_calibration_text
+
+        rec = self.config.recorder
+        calibration = self.config.calibration
+        session = {
+            "rig": self.config.rig,
+            "software": f"capture-service {__version__}",
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "cameras": {i.name: i.to_json() for i in infos},
+            "config": dump_config(self.config),
+        }
+        text = (
+            calibration.read_text(encoding="utf-8") if calibration else builtin_calibration_text()
+        )
+        return Recorder(
+            rec.directory, session, text, every=rec.every, allow_partial=rec.allow_partial,
+            queue_sets=rec.queue_sets, min_free_gb=rec.min_free_gb, max_gb=rec.max_gb,
+        )  # fmt: skip
 
     # --- data path -------------------------------------------------------------------------
 
@@ -317,6 +357,8 @@ class CaptureService:
             viewer = self.viewer
             if viewer is not None:
                 viewer.submit_set(item)  # after publishing: never delays the topics
+            if self.recorder is not None:
+                self.recorder.submit(item)
 
     def _publish_denoised(
         self, frame: Frame, depth: Any, set_id: int, t_sync_ns: int, t_ms: float
@@ -377,7 +419,7 @@ class CaptureService:
             },
             "sync": self._sync_report,
             "denoiser": self.denoise.status() if self.denoise else {"enabled": False},
-            "recorder": {"state": "off"},
+            "recorder": self._recorder_status(),
             "viewer": viewer.status() if (viewer := self.viewer) is not None else {"mode": "none"},
         }
 
@@ -398,6 +440,11 @@ class CaptureService:
         if self.viewer is not None:
             v = self.viewer.counters
             line += f" | viewer logged {v.logged} sets, dropped {v.dropped}"
+        if self.recorder is not None:
+            r = self.recorder
+            line += f" | recorded {r.written} sets, dropped {r.dropped}"
+            if r.state != "recording":
+                line += f" ({r.state})"
         if self.denoise is not None:
             d = self.denoise.status()
             err = d["error_vs_truth"]

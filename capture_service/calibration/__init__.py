@@ -41,6 +41,11 @@ class RigCalibration:
             ) from None
 
 
+def builtin_calibration_text() -> str:
+    """The built-in rig's calibration file, as stored beside a recording."""
+    return resources.files(__package__).joinpath(BUILTIN_RIG).read_text(encoding="utf-8")
+
+
 def load_rig_calibration(path: Path | None = None) -> RigCalibration:
     """Load a rig calibration YAML; the built-in H-frame rig when `path` is None."""
     if path is None:
