@@ -150,7 +150,11 @@ def test_garbage_on_the_raw_keys_does_not_stop_the_worker(service_process):
             for k in range(200):
                 payload, attachment = bad[k % len(bad)]
                 key = f"capture/mock/fuzz{k}/depth/raw"
-                sender.session.put(key, payload, attachment=attachment)
+                # blocking: a burst must not be thinned by Zenoh's drop-when-congested default
+                sender.session.put(
+                    key, payload, attachment=attachment,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )  # fmt: skip
         before = len(seen.den_meta)
         assert wait_until(lambda: seen.enough(before + 8, 4), 40, interval=0.02), worker.output[-2000:]  # fmt: skip
     worker.stop()
