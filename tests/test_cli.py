@@ -168,3 +168,18 @@ def test_no_colour_codes_in_piped_output(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "write_footer" in result.stderr  # the line is there
     assert "\x1b" not in result.stderr + result.stdout
+
+
+def test_record_refuses_what_it_cannot_do_in_one_line(tmp_path):
+    cases = [
+        (["record", "info"], "record info needs the recording's folder"),
+        (["record", "info", str(tmp_path)], "is not a recording: it has no session.json"),
+        (["record", "/proc/no-such-dir/rec", "--duration", "1"], "cannot record to /proc/no-such-dir/rec"),
+        (["record", str(tmp_path / "r"), "--every", "0"], "record --every"),
+        (["record", str(tmp_path / "r"), "--serial", "123"], "--raw-sdk"),
+    ]  # fmt: skip
+    for args, message in cases:
+        result = run_cli(*args)
+        assert result.returncode == 2, (args, result.stderr)
+        (error,) = beyond_starting(result.stderr)
+        assert error.startswith("capture-service: error: ") and message in error, (args, error)
