@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from capture_service.errors import ConfigError
 from capture_service.frames import Backend, SyncRole
+from capture_service.yaml_lines import line_of as _line_of
 
 # A Zenoh key chunk: rig and camera names become parts of key expressions.
 KEY_CHUNK = r"^[A-Za-z0-9_\-]+$"
@@ -464,30 +465,6 @@ def _allowed_keys(loc: Sequence[int | str]) -> str:
         if not (isinstance(model, type) and issubclass(model, BaseModel)):
             return "?"
     return ", ".join(model.model_fields)
-
-
-def _line_of(root: yaml.Node | None, loc: Sequence[int | str]) -> int | None:
-    """1-based line of the YAML node at `loc`, or of its deepest existing parent."""
-    node = root
-    line = node.start_mark.line + 1 if node is not None else None
-    for part in loc:
-        if isinstance(node, yaml.MappingNode):
-            for key_node, value_node in node.value:
-                if key_node.value == str(part):
-                    # an unknown key is reported at the key itself
-                    line = key_node.start_mark.line + 1
-                    node = value_node
-                    break
-            else:
-                return line
-        elif (
-            isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value)
-        ):
-            node = node.value[part]
-            line = node.start_mark.line + 1
-        else:
-            return line
-    return line
 
 
 def dump_config(config: ServiceConfig) -> dict[str, Any]:

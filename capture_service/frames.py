@@ -73,6 +73,7 @@ class CameraInfo:
     device_name: str = "Intel RealSense D415"
     usb_type: str = ""  # USB descriptor of the link ("3.2"), empty when not on USB
     recording: str = ""  # backend replay: the file the frames are played from
+    calibration: str = ""  # the rig calibration file T_rig_camera comes from ("" when none)
 
     def to_json(self, connected: bool = True) -> dict[str, Any]:
         return {
@@ -90,6 +91,7 @@ class CameraInfo:
             "backend": self.backend,
             "usb_type": self.usb_type,
             "recording": self.recording,
+            "calibration": self.calibration,
             "connected": connected,
         }
 

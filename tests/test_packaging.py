@@ -17,18 +17,22 @@ from conftest import endpoint, free_port
 ROOT = Path(__file__).resolve().parents[1]
 
 
+MAPPED = {"capture_service.models", "capture_service.rigs"}  # data folders, no __init__.py
+
+
 def _listed_packages() -> list[str]:
     config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     return sorted(config["packages"])
 
 
 def test_every_package_of_the_tree_is_in_the_wheels_list():
-    # the list is by hand (one package is mapped from models/): a new package must be on it
+    # the list is by hand (two are mapped, from models/ and calibration/): a new package must
+    # be on it
     tree = sorted(
         ".".join(p.parent.relative_to(ROOT).parts)
         for p in (ROOT / "capture_service").rglob("__init__.py")
     )
-    assert sorted(set(_listed_packages()) - {"capture_service.models"}) == tree
+    assert sorted(set(_listed_packages()) - MAPPED) == tree
 
 
 @pytest.fixture(scope="module")
@@ -53,9 +57,10 @@ def test_the_wheel_carries_the_shipped_model_its_card_and_the_rig(wheel: Path):
     names = set(zipfile.ZipFile(wheel).namelist())
     for model in (ROOT / "models").iterdir():
         assert f"capture_service/models/{model.name}" in names
-    assert "capture_service/calibration/h_frame_4x_d415.yaml" in names
+    for rig in (ROOT / "calibration").glob("*.yaml"):
+        assert f"capture_service/rigs/{rig.name}" in names
     for package in _listed_packages():
-        if package != "capture_service.models":
+        if package not in MAPPED:
             assert package.replace(".", "/") + "/__init__.py" in names
 
 
@@ -72,11 +77,12 @@ def test_the_service_runs_from_a_wheel_install_in_an_empty_directory(wheel: Path
     env = dict(os.environ, PYTHONPATH=str(site), PYTHONUNBUFFERED="1")
     where = subprocess.run(
         [sys.executable, "-c",
-         "import capture_service.denoise as d; print(d.__file__); print(d.SHIPPED_MODEL)"],
+         "import capture_service.denoise as d, capture_service.calibration as c; "
+         "print(d.__file__, d.SHIPPED_MODEL, c.BUILTIN_RIG)"],
         cwd=empty, env=env, check=True, capture_output=True, text=True, timeout=60,
     ).stdout.split()  # fmt: skip
     assert all(Path(p).is_relative_to(site) for p in where), where
-    assert Path(where[1]).is_file()
+    assert Path(where[1]).is_file() and Path(where[2]).is_file()
 
     result = subprocess.run(
         [sys.executable, "-m", "capture_service", "run", "--duration", "3",

@@ -1,10 +1,17 @@
-"""Rig calibration files: per-camera factory intrinsics and camera-to-rig poses."""
+"""Rig calibration files: per-camera factory intrinsics and camera-to-rig poses.
+
+The files live in `calibration/` at the top of the source tree (the wheel carries them as
+`capture_service/rigs`). A file is checked in full when it is loaded, and every problem is
+reported with the file and line it is on: a rotation that is not one, a translation no rig
+has, a camera name that cannot be a key chunk, an unknown key.
+"""
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -12,8 +19,24 @@ import yaml
 
 from capture_service.errors import ConfigError
 from capture_service.frames import Intrinsics
+from capture_service.yaml_lines import line_of
 
-BUILTIN_RIG = "h_frame_4x_d415.yaml"
+
+def _rigs_dir() -> Path:
+    """Inside the package when installed from a wheel, else `calibration/` at the top."""
+    package = Path(__file__).resolve().parents[1]
+    installed = package / "rigs"
+    return installed if installed.is_dir() else package.parent / "calibration"
+
+
+RIGS_DIR = _rigs_dir()
+BUILTIN_RIG = RIGS_DIR / "h_frame_4x_d415.yaml"
+
+ROTATION_TOLERANCE = 1e-6  # |R R^T - I| and |det R - 1|; write files at full precision
+MAX_TRANSLATION_M = 50.0  # farther from the rig origin than any lab
+_CAMERA_NAME = re.compile(r"[A-Za-z0-9_\-]+")
+_CAMERA_KEYS = {"unit", "factory_serial", "serial", "firmware", "intrinsics", "T_rig_camera"}
+_INTRINSICS_KEYS = {"width", "height", "fx", "fy", "cx", "cy", "model", "coeffs"}
 
 
 @dataclass(frozen=True)
@@ -43,41 +66,106 @@ class RigCalibration:
 
 def builtin_calibration_text() -> str:
     """The built-in rig's calibration file, as stored beside a recording."""
-    return resources.files(__package__).joinpath(BUILTIN_RIG).read_text(encoding="utf-8")
+    return BUILTIN_RIG.read_text(encoding="utf-8")
 
 
 def load_rig_calibration(path: Path | None = None) -> RigCalibration:
-    """Load a rig calibration YAML; the built-in H-frame rig when `path` is None."""
+    """Load and check a rig calibration YAML; the built-in H-frame rig when `path` is None."""
     if path is None:
-        ref = resources.files(__package__).joinpath(BUILTIN_RIG)
-        text, source = ref.read_text(encoding="utf-8"), f"<built-in {BUILTIN_RIG}>"
+        path, source = BUILTIN_RIG, f"<built-in {BUILTIN_RIG.name}>"
     else:
-        try:
-            text, source = Path(path).read_text(encoding="utf-8"), str(path)
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read calibration file ({exc.strerror})") from None
+        source = str(path)
     try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{source}: cannot read calibration file ({exc.strerror})") from None
+    return parse_rig_calibration(text, source)
+
+
+def parse_rig_calibration(text: str, source: str = "<calibration>") -> RigCalibration:
+    """Parse a calibration file's text; a problem raises one ConfigError naming its line."""
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.safe_load(text)
-        cams = {}
-        for name, entry in data["cameras"].items():
-            k = entry["intrinsics"]
-            T = np.asarray(entry["T_rig_camera"], dtype=np.float64)
-            if T.shape != (4, 4):
-                raise ValueError(f"camera {name}: T_rig_camera must be 4x4, got {T.shape}")
-            R = T[:3, :3]
-            if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-                raise ValueError(f"camera {name}: T_rig_camera's rotation is not orthonormal")
-            intr = Intrinsics(
-                width=int(k["width"]),
-                height=int(k["height"]),
-                fx=float(k["fx"]),
-                fy=float(k["fy"]),
-                cx=float(k["cx"]),
-                cy=float(k["cy"]),
-            )
-            cams[str(name)] = CameraCalibration(
-                str(name), intr, T, str(entry.get("firmware", "mock"))
-            )
-        return RigCalibration(source, str(data.get("rig", "rig")), cams)
-    except (KeyError, TypeError, ValueError, AttributeError, yaml.YAMLError) as exc:
-        raise ConfigError(f"{source}: invalid rig calibration: {exc}") from None
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f"{source}:{mark.line + 1}" if mark else source
+        raise ConfigError(f"{where}: invalid YAML: {exc.problem or exc}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: invalid YAML: {exc}") from None
+
+    def fail(loc: tuple[int | str, ...], problem: str) -> ConfigError:
+        line = line_of(root, loc)
+        where = f"{source}:{line}" if line else source
+        return ConfigError(f"{where}: {problem}")
+
+    if not isinstance(data, dict):
+        raise fail((), "a rig calibration is a mapping with `rig` and `cameras`")
+    cams_doc = data.get("cameras")
+    if not isinstance(cams_doc, dict) or not cams_doc:
+        raise fail(("cameras",), "`cameras` must map each camera's name to its calibration")
+    cams = {}
+    for raw_name, entry in cams_doc.items():
+        name = str(raw_name)
+        cams[name] = _camera(name, entry, lambda loc, msg, n=raw_name: fail(("cameras", n, *loc), msg))  # fmt: skip
+    return RigCalibration(source, str(data.get("rig", "rig")), cams)
+
+
+def _camera(name: str, entry: Any, fail: Any) -> CameraCalibration:
+    if not _CAMERA_NAME.fullmatch(name):
+        raise fail((), f"camera name {name!r} may hold only letters, digits, _ and -")
+    if not isinstance(entry, dict):
+        raise fail((), f"camera {name}: expected a mapping with intrinsics and T_rig_camera")
+    for key in entry:
+        if key not in _CAMERA_KEYS:
+            raise fail((key,), f"camera {name}: unknown key {key!r} (allowed: {', '.join(sorted(_CAMERA_KEYS))})")  # fmt: skip
+    k = entry.get("intrinsics")
+    if not isinstance(k, dict):
+        raise fail(("intrinsics",), f"camera {name}: intrinsics must be a mapping of width, height, fx, fy, cx, cy")  # fmt: skip
+    for key in k:
+        if key not in _INTRINSICS_KEYS:
+            raise fail(("intrinsics", key), f"camera {name}: unknown intrinsics key {key!r} (allowed: {', '.join(sorted(_INTRINSICS_KEYS))})")  # fmt: skip
+    values: dict[str, float] = {}
+    for key in ("width", "height", "fx", "fy", "cx", "cy"):
+        v = k.get(key)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v <= 0:
+            raise fail(("intrinsics", key), f"camera {name}: intrinsics.{key} must be a positive number, got {v!r}")  # fmt: skip
+        values[key] = float(v)
+    width, height = values["width"], values["height"]
+    if width != int(width) or height != int(height):
+        raise fail(("intrinsics", "width"), f"camera {name}: intrinsics width and height are whole pixels")  # fmt: skip
+    if not (0 < values["cx"] < width and 0 < values["cy"] < height):
+        raise fail(("intrinsics", "cx"), f"camera {name}: the principal point ({values['cx']:g}, {values['cy']:g}) lies outside the {width:g}x{height:g} image")  # fmt: skip
+    coeffs = k.get("coeffs", [0.0] * 5)
+    if not isinstance(coeffs, list) or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in coeffs):  # fmt: skip
+        raise fail(("intrinsics", "coeffs"), f"camera {name}: intrinsics.coeffs must be a list of numbers")  # fmt: skip
+    intr = Intrinsics(
+        width=int(width), height=int(height), fx=values["fx"], fy=values["fy"],
+        cx=values["cx"], cy=values["cy"], model=str(k.get("model", "brown_conrady")),
+        coeffs=tuple(float(c) for c in coeffs),
+    )  # fmt: skip
+    T = _pose(name, entry.get("T_rig_camera"), fail)
+    return CameraCalibration(name, intr, T, str(entry.get("firmware", "mock")))
+
+
+def _pose(name: str, rows: Any, fail: Any) -> npt.NDArray[np.float64]:
+    loc = ("T_rig_camera",)
+    try:
+        T = np.asarray(rows, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise fail(loc, f"camera {name}: T_rig_camera must be 4 rows of 4 numbers") from None
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise fail(loc, f"camera {name}: T_rig_camera must be 4 rows of 4 finite numbers, got shape {T.shape}")  # fmt: skip
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+        raise fail(loc, f"camera {name}: T_rig_camera's last row must be [0, 0, 0, 1]")
+    R = T[:3, :3]
+    error = float(np.abs(R @ R.T - np.eye(3)).max())
+    if error > ROTATION_TOLERANCE or abs(np.linalg.det(R) - 1.0) > ROTATION_TOLERANCE:
+        raise fail(loc, (
+            f"camera {name}: T_rig_camera's rotation is not orthonormal (|R R^T - I| = "
+            f"{error:.2g}, det {np.linalg.det(R):.6f}; tolerance {ROTATION_TOLERANCE:g}); write "
+            "it at full precision, as `capture-service calibrate` does"
+        ))  # fmt: skip
+    if np.linalg.norm(T[:3, 3]) > MAX_TRANSLATION_M:
+        raise fail(loc, f"camera {name}: T_rig_camera's translation {T[:3, 3].round(3).tolist()} is over {MAX_TRANSLATION_M:g} m from the rig origin; it is in metres")  # fmt: skip
+    return T

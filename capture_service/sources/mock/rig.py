@@ -196,6 +196,7 @@ class MockCamera(CameraSource):
             sync_role=config.sync_role,
             firmware=calib.firmware,
             backend="mock",
+            calibration=rig.calibration.source,
         )
         self._renderer: CameraRenderer | None = None
         self._model: D415DepthModel | None = None

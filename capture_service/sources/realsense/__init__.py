@@ -34,11 +34,14 @@ def create_realsense_sources(
             pose = np.eye(4)
             uncalibrated.append(cam.name)
         if cam.backend == "realsense-playback":
-            sources.append(RealSensePlayback(cam, pose))
+            source: RealSenseCamera = RealSensePlayback(cam, pose)
         else:
             if directory is None:
                 directory = ContextDirectory()
-            sources.append(RealSenseCamera(cam, pose, directory))
+            source = RealSenseCamera(cam, pose, directory)
+        if cam.name not in uncalibrated:
+            source.calibration_source = calibration.source
+        sources.append(source)
     for name in uncalibrated:
         log.warning("%s: not in the calibration; its pose is the rig origin", name)
     if config.calibration is None:

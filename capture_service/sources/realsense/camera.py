@@ -96,6 +96,7 @@ class RealSenseCamera(CameraSource):
         self.cam = cam
         self.frame_timeout_s = cam.realsense.frame_timeout_s
         self._pose = T_rig_camera
+        self.calibration_source = ""  # the file the pose comes from, for the camera's info
         self._directory = directory
         self._rs = load_sdk()
         self._advanced_json = self._read_advanced_json()
@@ -223,6 +224,7 @@ class RealSenseCamera(CameraSource):
             device_name=desc.name,
             usb_type=desc.usb_type,
             recording=self._recording_name(),
+            calibration=self.calibration_source,
         )
 
     def _recording_name(self) -> str:
