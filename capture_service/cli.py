@@ -152,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     record.add_argument(
         "output", type=Path, metavar="DIR",
-        help="the recording's folder (resumed if it exists), or `info`; with --raw-sdk OUT.db3",
+        help="the recording's folder (resumed if it exists); `info DIR`; `start DIR` / `stop` "
+        "ask a running service (--connect) to start or stop recording; with --raw-sdk OUT.db3",
     )  # fmt: skip
     record.add_argument("folder", type=Path, nargs="?", help="after `info`: the recording")
     record.add_argument(
@@ -170,8 +171,47 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--min-free-gb", type=float, metavar="G", help="keep G GB free (1)")
     record.add_argument("--allow-partial", action="store_true", help="also sets missing a camera")
     record.add_argument("--overwrite", action="store_true", help="--raw-sdk: replace OUT.db3")
+    record.add_argument("--rig", default="*", help="start/stop: the rig (the one that answers)")
     _add_zenoh_flags(record, "tcp/127.0.0.1:7447")
     record.set_defaults(handler=cmd_record)
+
+    replay = sub.add_parser(
+        "replay",
+        help="play a recording through the pipeline (publish, denoise, view, record) as if "
+        "its cameras were there",
+    )
+    replay.add_argument("folder", type=Path, metavar="DIR", help="the recording's folder")
+    replay.add_argument(
+        "--speed", type=float, default=1.0, metavar="X",
+        help="1 = the recorded pace (default), 2 = twice as fast, 0 = as fast as it reads",
+    )  # fmt: skip
+    replay.add_argument("--loop", action="store_true", help="start again at the end")
+    replay.add_argument(
+        "--config", type=Path, metavar="FILE",
+        help="service config for everything but the cameras (Zenoh, denoiser, viewer, ...)",
+    )  # fmt: skip
+    replay.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    replay.add_argument(
+        "--denoise", nargs="?", const=DEFAULT_MODEL, type=Path, metavar="MODEL.onnx",
+        help=f"denoise with this model (default: the shipped {DEFAULT_MODEL.name})",
+    )  # fmt: skip
+    replay.add_argument("--no-denoise", action="store_true", help="publish raw depth only")
+    replay.add_argument("--record", type=Path, metavar="DIR", help="record the replayed sets")
+    replay.add_argument("--rerun", metavar="MODE", help="live view in Rerun (as for run)")
+    _add_zenoh_flags(replay, "default tcp/127.0.0.1:7447")
+    replay.set_defaults(handler=cmd_replay)
+
+    export_ddd = sub.add_parser(
+        "export-ddd",
+        help="export a recording in the layout the paper's own training code reads "
+        "(docs/recording-format.md)",
+    )
+    export_ddd.add_argument("folder", type=Path, metavar="DIR", help="the recording's folder")
+    export_ddd.add_argument(
+        "out", type=Path, metavar="OUT",
+        help="the export's root (device_repository.json; the recording goes into OUT/<name>)",
+    )  # fmt: skip
+    export_ddd.set_defaults(handler=cmd_export_ddd)
 
     denoise = sub.add_parser(
         "denoise", help="a stand-alone denoise worker: subscribes raw, publishes denoised"
@@ -235,6 +275,11 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--time-limit", type=float, metavar="MIN",
         help="stop after MIN minutes with a checkpoint (continue later with --resume)",
+    )  # fmt: skip
+    train.add_argument(
+        "--data", type=Path, metavar="DIR",
+        help="self-supervised: train on the sets of a recording (or an export-ddd output) "
+        "instead of procedural worlds",
     )  # fmt: skip
     train.add_argument(
         "--init",
@@ -365,6 +410,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             log.info("running the %d attached RealSense cameras", len(config.cameras))
     if args.truth:
         config.mock.truth = True
+    _apply_run_flags(config, args)
+    return _run_service(config, args)
+
+
+def _apply_run_flags(config: Any, args: argparse.Namespace) -> None:
     if args.denoise is not None and args.no_denoise:
         raise UserError("--denoise and --no-denoise contradict each other; pass one")
     if args.denoise is not None:
@@ -374,6 +424,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         config.denoiser.enabled = False
     if args.record is not None:
         config.recorder.enabled, config.recorder.directory = True, args.record
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from capture_service.config import load_config
+    from capture_service.sources.replay import replay_config
+
+    if not 0 <= args.speed <= 100:
+        raise UserError(f"--speed {args.speed:g}: give 0 (as fast as it reads) up to 100")
+    if not args.folder.is_dir():
+        raise UserError(f"{args.folder}: no such folder; name a recording's folder")
+    base = load_config(args.config) if args.config else None
+    config = replay_config(args.folder, base, speed=args.speed, loop=args.loop)
+    _apply_run_flags(config, args)
+    if config.recorder.enabled and config.recorder.directory.resolve() == args.folder.resolve():
+        raise UserError(f"--record {args.record}: that is the recording being played; record into another folder")  # fmt: skip
     return _run_service(config, args)
 
 
@@ -522,6 +587,8 @@ def _record_sets(args: argparse.Namespace) -> int:
         info = RecordingReader(args.folder).info()
         print(json.dumps(info, indent=2))
         return 0
+    if str(args.output) in ("start", "stop"):
+        return _record_remote(args)
     if args.folder is not None:
         raise UserError(f"record takes one folder; {args.folder} is one too many")
     if args.serial or args.camera:
@@ -551,6 +618,61 @@ def _record_sets(args: argparse.Namespace) -> int:
     if args.config is None:
         config.denoiser.enabled = False
     return _run_service(config, args)
+
+
+def _record_remote(args: argparse.Namespace) -> int:
+    """`record start DIR` / `record stop`: the running service's recorder, over Zenoh."""
+    from capture_service.client import CaptureClient
+    from capture_service.transport.session import client_settings
+
+    start = str(args.output) == "start"
+    if start and args.folder is None:
+        raise UserError("record start needs the folder: record start DIR [--connect EP]")
+    if not start and args.folder is not None:
+        raise UserError("record stop takes no folder")
+    settings = client_settings(connect=args.connect, listen=args.listen, mode="client")
+    with CaptureClient(args.connect, args.listen, args.zenoh_config, settings=settings) as client:
+        if start:
+            reply = client.start_recording(
+                args.rig, str(args.folder), args.duration, args.every, args.max_gb
+            )
+        else:
+            reply = client.stop_recording(args.rig)
+    if not reply.get("ok"):
+        raise UserError(f"record {args.output}: {reply.get('error', 'refused')}")
+    rec = reply.get("recorder", {})
+    if start:
+        print(f"recording to {reply['folder']} (segment {rec.get('segment')})")
+    else:
+        print(f"stopped recording to {reply['folder']}: {rec.get('sets_written')} sets written, {rec.get('sets_dropped')} dropped")  # fmt: skip
+    return 0
+
+
+def cmd_export_ddd(args: argparse.Namespace) -> int:
+    from capture_service.recording.export_ddd import export_ddd
+
+    if not args.folder.is_dir():
+        raise UserError(f"{args.folder}: no such folder; name a recording's folder")
+    tty = sys.stderr.isatty()
+    shown = [0.0]
+
+    def progress(done: int, total: int) -> None:
+        now = time.monotonic()
+        if done == total or now - shown[0] >= (0.2 if tty else 5.0):
+            shown[0] = now
+            line = f"{args.folder}: {done}/{total} sets exported"
+            print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr)
+
+    summary = export_ddd(args.folder, args.out, progress)
+    if tty:
+        print(file=sys.stderr)
+    devices = ", ".join(f"{cam} as {dev}" for cam, dev in summary.devices.items())
+    skipped = f"; {summary.sets_skipped} sets missing a camera left out" if summary.sets_skipped else ""  # fmt: skip
+    print(
+        f"{summary.folder}: {summary.sets_written} sets of {devices}{skipped}; give the "
+        f"paper's loader {summary.root}"
+    )
+    return 0
 
 
 def cmd_denoise(args: argparse.Namespace) -> int:
@@ -632,6 +754,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         bf16={"auto": None, "fp32": False, "bf16": True}[args.precision],
         checkpoint_every_s=args.checkpoint_every, validate_every=args.validate_every,
         terms=terms, init=str(args.init) if args.init else None,
+        data=str(args.data) if args.data else None,
     )  # fmt: skip
     history = trainer.train(
         args.output, settings, resume=args.resume,

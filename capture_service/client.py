@@ -210,6 +210,41 @@ class CaptureClient:
     def status(self, rig: str = "*", timeout: float = 2.0) -> list[dict[str, Any]]:
         return self.query(f"{self.prefix}/{rig}/@control/status", timeout)
 
+    def start_recording(
+        self,
+        rig: str,
+        path: str,
+        duration_s: float | None = None,
+        every: int | None = None,
+        max_gb: float | None = None,
+        timeout: float = 10.0,
+    ) -> dict[str, Any]:
+        """Ask rig's service to record into `path` (inside its `recorder.allowed_roots`).
+        The reply: `ok`, and `folder` and `recorder` (its status), or `error` when refused;
+        `{"ok": False, "error": ...}` when no service answers."""
+        request = {"path": path, "duration_s": duration_s, "every": every, "max_gb": max_gb}
+        payload = json.dumps({k: v for k, v in request.items() if v is not None}).encode()
+        return self._request(f"{self.prefix}/{rig}/@control/record/start", payload, timeout)
+
+    def stop_recording(self, rig: str, timeout: float = 30.0) -> dict[str, Any]:
+        """Ask rig's service to stop recording (it writes what is queued first)."""
+        return self._request(f"{self.prefix}/{rig}/@control/record/stop", b"", timeout)
+
+    def _request(self, key: str, payload: bytes, timeout: float) -> dict[str, Any]:
+        answers = []
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                try:
+                    answers.append(json.loads(reply.ok.payload.to_bytes()))
+                except ValueError:
+                    continue
+        if not answers:
+            return {"ok": False, "error": f"no service answered on {key} within {timeout:g} s"}
+        if len(answers) > 1:
+            return {"ok": False, "error": f"{len(answers)} services answered on {key}; name the rig"}  # fmt: skip
+        answer = answers[0]
+        return answer if isinstance(answer, dict) else {"ok": False, "error": "a malformed reply"}
+
     def close(self) -> None:
         for stream in self._streams:
             stream.close()

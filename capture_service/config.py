@@ -146,11 +146,6 @@ class CameraConfig(_Model):
                 f"camera {self.name}: {self.width}x{self.height}@{self.fps} is not a supported "
                 f"D415 depth mode; use one of {allowed}"
             )
-        if self.backend == "replay":
-            raise ValueError(
-                f"camera {self.name}: backend replay (recorded sets) is not available yet; use "
-                "mock, realsense or realsense-playback"
-            )
         if self.backend == "realsense-playback" and self.realsense.file is None:
             raise ValueError(
                 f"camera {self.name}: backend realsense-playback needs realsense.file "
@@ -227,6 +222,32 @@ class RecorderConfig(_Model):
         1.0, ge=0, description="Stop recording (cleanly) when the disk has less free space."
     )
     max_gb: float | None = Field(None, gt=0, description="Stop recording after this much data.")
+    allowed_roots: list[Path] = Field(
+        default_factory=list,
+        description="Folders `@control/record/start` may record into (a relative path goes "
+        "into the first); the recorder's directory when empty.",
+    )
+    max_write_mb_s: float | None = Field(
+        None,
+        gt=0,
+        description="Write at most this many MB/s (a shared disk); sets beyond are dropped, "
+        "counted.",
+    )
+
+
+class ReplayConfig(_Model):
+    """Playing a recording (`backend: replay`, `capture-service replay DIR`)."""
+
+    recording: Path | None = Field(
+        None, description="The recording's folder (docs/recording-format.md)."
+    )
+    speed: float = Field(
+        1.0,
+        ge=0,
+        le=100,
+        description="1 = the recorded pace, 2 = twice as fast, 0 = as fast as read.",
+    )
+    loop: bool = Field(False, description="Start again at the end (ids and times go on rising).")
 
 
 class ViewerConfig(_Model):
@@ -277,6 +298,7 @@ class ServiceConfig(_Model):
     mock: MockRigConfig = Field(default_factory=MockRigConfig)
     denoiser: DenoiserConfig = Field(default_factory=DenoiserConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
+    replay: ReplayConfig = Field(default_factory=ReplayConfig)
     viewer: ViewerConfig = Field(default_factory=ViewerConfig)
     stats_interval_s: float = Field(5.0, gt=0, description="Period of the stats log line.")
     status_interval_s: float = Field(1.0, gt=0, description="Period of the status topic.")
@@ -297,6 +319,13 @@ class ServiceConfig(_Model):
             raise ValueError(f"more than one sync master ({', '.join(masters)}); keep one")
         if not masters and any(c.sync_role == "slave" for c in self.cameras):
             raise ValueError("cameras set to sync_role slave but none is master; name one master")
+        replayed = {c.backend == "replay" for c in self.cameras}
+        if len(replayed) > 1:
+            raise ValueError("replayed cameras cannot be mixed with live ones in one rig")
+        if replayed == {True} and self.replay.recording is None:
+            raise ValueError(
+                "backend replay needs replay.recording: the folder of the recording to play"
+            )
         fps = {c.fps for c in self.cameras}
         if len(fps) > 1:
             raise ValueError(f"cameras run at different fps {sorted(fps)}; sets need one rate")
@@ -397,6 +426,15 @@ def _check_files(config: ServiceConfig, root: yaml.Node | None, source: str) -> 
     for i, cam in enumerate(config.cameras):
         named.append((("cameras", i, "realsense", "advanced_json"), cam.realsense.advanced_json))
         named.append((("cameras", i, "realsense", "file"), cam.realsense.file))
+    folder = config.replay.recording
+    replayed = config.cameras[0].backend == "replay"
+    if replayed and folder is not None and not (folder / "session.json").is_file():
+        line = _line_of(root, ("replay", "recording"))
+        where = f"{source}:{line}" if line else source
+        raise ConfigError(
+            f"{where}: replay.recording: {folder} holds no recording (no session.json); "
+            "name a folder that `capture-service record` wrote"
+        )
     for loc, path in named:
         if path is not None and not path.is_file():
             line = _line_of(root, loc)
@@ -414,6 +452,8 @@ def _resolve_paths(config: ServiceConfig, base_dir: Path) -> None:
 
     config.zenoh.config_file = fix(config.zenoh.config_file)
     config.calibration = fix(config.calibration)
+    config.replay.recording = fix(config.replay.recording)
+    config.recorder.allowed_roots = [fix(p) or p for p in config.recorder.allowed_roots]
     if "directory" in config.recorder.model_fields_set:  # written in the file, not the default
         config.recorder.directory = fix(config.recorder.directory) or config.recorder.directory
     if config.viewer.mode == "save" and config.viewer.target:

@@ -111,6 +111,8 @@ class Frame:
     t_host_ns: int  # host wall-clock time at which the frame reached us
     intrinsics: Intrinsics
     truth: npt.NDArray[np.uint16] | None = None  # (H, W) clean depth, mock rig only
+    # replay: the id of the set the frame was recorded in, which the replayed set keeps
+    recorded_set: int | None = None
 
 
 @dataclass

@@ -82,6 +82,10 @@ class CaptureService:
         self.denoise: DenoiseStage | None = None
         self.recorder: Recorder | None = None
         self._recorder_error: str | None = None
+        self._recorder_folder: Path = config.recorder.directory
+        self._recorder_lock = threading.Lock()  # remote start/stop against each other and close
+        self._recording_until: float | None = None  # monotonic end of a timed remote recording
+        self._infos: list[CameraInfo] = []
         self.viewer: Any = None  # a viewer.rerun_log.RigLogger while logging to Rerun
         self.viewer_status: dict[str, Any] | None = None
         self.assembler = SyncAssembler(
@@ -125,6 +129,7 @@ class CaptureService:
                 denoised=denoiser is not None,
                 status_provider=self.status,
                 config_provider=lambda: dump_config(self.config),
+                record_control=(self.remote_start, self.remote_stop),
             )
         except BaseException:
             self.session.close()
@@ -134,9 +139,10 @@ class CaptureService:
             self.denoise = DenoiseStage(
                 denoiser, self._publish_denoised, workers=self.config.denoiser.workers
             )
+        self._infos = infos
         if self.config.recorder.enabled:
             try:
-                self.recorder = self._start_recorder(infos)
+                self.recorder = self._start_recorder(self.config.recorder.directory)
             except OSError as exc:  # the service publishes on without recording
                 folder = self.config.recorder.directory
                 self._recorder_error = f"cannot record to {folder}: {exc.strerror or exc}"
@@ -209,8 +215,9 @@ class CaptureService:
             thread.join(10.0)
         if self.denoise is not None:
             self.denoise.close()
-        if self.recorder is not None:
-            self.recorder.close()
+        with self._recorder_lock:
+            if self.recorder is not None:
+                self.recorder.close()
         viewer = self.viewer
         self._close_viewer()
         # the logger's final counters (after its queue was drained), for callers and benchmarks
@@ -239,17 +246,102 @@ class CaptureService:
         self.close()
 
     def _recorder_status(self) -> dict[str, Any]:
-        if self.recorder is not None:
-            return self.recorder.status()
+        recorder = self.recorder
+        if recorder is not None:
+            return recorder.status()
         if self._recorder_error is not None:
-            folder = str(self.config.recorder.directory)
+            folder = str(self._recorder_folder)
             return {"state": "failed", "folder": folder, "error": self._recorder_error}
         return {"state": "off"}
 
-    def _start_recorder(self, infos: list[CameraInfo]) -> Recorder:
+    # --- remote recording control (@control/record/start, record/stop) ----------------------
+
+    def start_recording(
+        self,
+        folder: Path,
+        duration_s: float | None = None,
+        every: int | None = None,
+        max_gb: float | None = None,
+    ) -> dict[str, Any]:
+        """Start recording into `folder` (resumed when it holds a recording); the recorder's
+        status. Raises ControlError when refused: already recording, or the folder unusable."""
+        from capture_service.recording.control import ControlError
+        from capture_service.recording.format import RecordingError
+
+        with self._recorder_lock:
+            if self._stop.is_set() or self.publisher is None:
+                raise ControlError("the service is not running")
+            current = self.recorder
+            if current is not None and current.state == "recording":
+                raise ControlError(f"already recording to {current.folder}; stop that first")
+            if current is not None:
+                current.close()  # a recording that stopped by itself: its files are closed
+            try:
+                Path(folder).mkdir(parents=True, exist_ok=True)
+                recorder = self._start_recorder(Path(folder), every=every, max_gb=max_gb)
+            except RecordingError as exc:
+                raise ControlError(str(exc)) from None
+            except OSError as exc:
+                raise ControlError(f"cannot record to {folder}: {exc.strerror or exc}") from None
+            self.recorder, self._recorder_error = recorder, None
+            self._recorder_folder = Path(folder)
+            self._recording_until = None if duration_s is None else time.monotonic() + duration_s
+            return recorder.status()
+
+    def stop_recording(self) -> dict[str, Any]:
+        """Stop recording (what is queued is written first); the final status. Raises
+        ControlError when nothing is being recorded."""
+        from capture_service.recording.control import ControlError
+
+        with self._recorder_lock:
+            recorder = self.recorder
+            if recorder is None or recorder.state != "recording":
+                raise ControlError("not recording")
+            recorder.close()
+            self._recording_until = None
+            return recorder.status()
+
+    def _end_timed_recording(self) -> None:
+        from capture_service.recording.control import ControlError
+
+        try:
+            status = self.stop_recording()
+            log.info("recording %s: its duration is over (%d sets)", status["folder"], status["sets_written"])  # fmt: skip
+        except ControlError:
+            pass  # stopped meanwhile
+
+    def remote_start(self, payload: bytes) -> dict[str, Any]:
+        """`@control/record/start`: JSON request in, JSON reply out; refusals change nothing."""
+        from capture_service.recording.control import ControlError, parse_start, resolve_folder
+
+        try:
+            request = parse_start(payload)
+            roots = self.config.recorder.allowed_roots or [self.config.recorder.directory]
+            folder = resolve_folder(request.path, roots)
+            status = self.start_recording(folder, request.duration_s, request.every, request.max_gb)
+        except ControlError as exc:
+            log.warning("refused a remote recording start: %s", exc)
+            return {"ok": False, "error": str(exc)}
+        log.info("recording to %s, started remotely", folder)
+        return {"ok": True, "folder": str(folder), "recorder": status}
+
+    def remote_stop(self, payload: bytes) -> dict[str, Any]:
+        """`@control/record/stop`: stops the recording; the reply has its final counters."""
+        from capture_service.recording.control import ControlError
+
+        try:
+            status = self.stop_recording()
+        except ControlError as exc:
+            return {"ok": False, "error": str(exc)}
+        return {"ok": True, "folder": status["folder"], "recorder": status}
+
+    def _start_recorder(
+        self, folder: Path, every: int | None = None, max_gb: float | None = None
+    ) -> Recorder:
         from capture_service.calibration import builtin_calibration_text
 
         rec = self.config.recorder
+        infos = self._infos
         calibration = self.config.calibration
         session = {
             "rig": self.config.rig,
@@ -262,8 +354,9 @@ class CaptureService:
             calibration.read_text(encoding="utf-8") if calibration else builtin_calibration_text()
         )
         return Recorder(
-            rec.directory, session, text, every=rec.every, allow_partial=rec.allow_partial,
-            queue_sets=rec.queue_sets, min_free_gb=rec.min_free_gb, max_gb=rec.max_gb,
+            folder, session, text, every=every or rec.every, allow_partial=rec.allow_partial,
+            queue_sets=rec.queue_sets, min_free_gb=rec.min_free_gb, max_gb=max_gb or rec.max_gb,
+            max_write_mb_s=rec.max_write_mb_s,
         )  # fmt: skip
 
     # --- data path -------------------------------------------------------------------------
@@ -331,6 +424,11 @@ class CaptureService:
                 viewer = self.viewer
                 if viewer is not None:
                     viewer.submit_stats(status)
+            until = self._recording_until
+            if until is not None and now >= until:
+                self._recording_until = None
+                # closing waits for the disk: never in the dispatcher
+                threading.Thread(target=self._end_timed_recording, name="record-stop", daemon=True).start()  # fmt: skip
             if now >= next_stats:
                 next_stats = now + self.config.stats_interval_s
                 log.info("%s", self.stats_line())
@@ -357,8 +455,9 @@ class CaptureService:
             viewer = self.viewer
             if viewer is not None:
                 viewer.submit_set(item)  # after publishing: never delays the topics
-            if self.recorder is not None:
-                self.recorder.submit(item)
+            recorder = self.recorder  # read once: a remote stop may replace it
+            if recorder is not None:
+                recorder.submit(item)
 
     def _publish_denoised(
         self, frame: Frame, depth: Any, set_id: int, t_sync_ns: int, t_ms: float
@@ -440,8 +539,8 @@ class CaptureService:
         if self.viewer is not None:
             v = self.viewer.counters
             line += f" | viewer logged {v.logged} sets, dropped {v.dropped}"
-        if self.recorder is not None:
-            r = self.recorder
+        r = self.recorder
+        if r is not None:
             line += f" | recorded {r.written} sets, dropped {r.dropped}"
             if r.state != "recording":
                 line += f" ({r.state})"

@@ -153,7 +153,13 @@ class SyncAssembler:
 
     def _emit(self, p: _Pending) -> FrameSet:
         set_id = self._next_id
-        self._next_id += 1
+        recorded = {f.recorded_set for f in p.frames.values()}
+        if len(recorded) == 1:
+            (hint,) = recorded
+            # a replayed set keeps its recorded id while ids still increase
+            if hint is not None and hint >= set_id:
+                set_id = hint
+        self._next_id = set_id + 1
         missing = [c for c in self.cameras if c not in p.frames]
         if missing:
             self.stats.partial += 1

@@ -138,6 +138,6 @@ def test_save_path_and_recordings_folder_resolve_against_the_config_folder(tmp_p
     assert load_config(path).viewer.target == "9877"  # a port, not a path
 
 
-def test_a_backend_that_is_not_there_yet_fails_at_load(tmp_path):
-    with pytest.raises(ConfigError, match=r":2: .*backend replay .* is not available yet"):
+def test_a_replayed_rig_without_its_recording_fails_at_load(tmp_path):
+    with pytest.raises(ConfigError, match=r"r.yaml:1: .*backend replay needs replay.recording"):
         parse_config("cameras:\n  - {name: c, serial: '1', backend: replay}\n", source="r.yaml")

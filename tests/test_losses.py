@@ -51,7 +51,8 @@ def test_charbonnier_known_value_zero_and_mask():
     # the paper's eps² = 0.2
     expected = (math.sqrt(0.09 + 0.2) - math.sqrt(0.2)) / 2
     assert charbonnier(pred, target, mask).item() == pytest.approx(expected, abs=1e-6)
-    assert charbonnier(target, target, torch.ones_like(mask)).item() == 0.0
+    # sqrt(eps²) - eps: zero up to float32 rounding of the square root
+    assert charbonnier(target, target, torch.ones_like(mask)).item() == pytest.approx(0.0, abs=1e-6)
     x, y, m = _images(3)
     assert charbonnier(x, y, m) > 0
     assert charbonnier(_hide(x, m), y, m) == charbonnier(x, y, m)

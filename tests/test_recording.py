@@ -182,3 +182,38 @@ def test_a_full_or_read_only_disk_stops_recording_not_publishing(service_process
     expected = {"low-space guard": "GB free (the guard is 1 GB)", "full": "No space left",
                 "read-only": "Read-only file system"}  # fmt: skip
     assert expected[disk] in out, out[-2000:]
+
+
+def test_a_slow_disk_drops_whole_sets_counted_and_never_holds_up_publishing(service_process, tmp_path: Path):  # fmt: skip
+    # the disk takes 3 MB/s where the rig makes about 40: most sets cannot be written
+    folder, port, config = tmp_path / "rec", free_port(), tmp_path / "slow.yaml"
+    config.write_text("recorder: {max_write_mb_s: 3, queue_sets: 4}\ndenoiser: {enabled: false}\n")
+    service = service_process(
+        "run", "--config", str(config), "--record", str(folder), "--duration", "9",
+        "--listen", endpoint(port),
+    )  # fmt: skip
+    assert wait_until(lambda: "publishing under" in service.output, 40), service.output[-2000:]
+    first = last = None
+    with CaptureClient(connect=[endpoint(port)]) as client:
+        statuses = client.subscribe("capture/mock/status", buffer=16)
+        raw = client.subscribe("capture/mock/cam0/depth/raw", buffer=1024)
+        received = 0  # raw frames of cam0 since the first status
+        while service.proc.poll() is None:
+            got = raw.get(timeout=0.1) is not None
+            received += got and first is not None
+            while (m := statuses.get(timeout=0)) is not None:
+                first, last = first or m.data, m.data
+        assert service.wait(60) == 0, service.output[-3000:]
+    assert first is not None and last is not None and first is not last, service.output[-2000:]
+    rec, sets = last["recorder"], last["sets"]
+    assert rec["state"] == "recording" and rec["sets_written"] > 0
+    assert rec["sets_dropped"] > rec["sets_written"]  # dropped, and counted
+    # the publisher lost nothing: every set was published and reached the subscriber
+    assert sets["dropped"] == 0 and sets["published"] > 60
+    published = last["cameras"]["cam0"]["published"] - first["cameras"]["cam0"]["published"]
+    assert published > 30 and received >= 0.9 * published
+    # the throttle holds: never more than 3 MB per second of recording
+    elapsed = last["uptime_s"]
+    assert rec["bytes"] <= 3e6 * elapsed * 1.1 + 3e6
+    for s in RecordingReader(folder).sets():  # what was written is whole
+        assert not s.partial and sorted(s.load()) == CAMERAS

@@ -83,3 +83,23 @@ def test_self_supervised_training_runs_without_the_truth(tmp_path):
     assert torch.equal(first["total"], second["total"])
     first["total"].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
+
+
+def test_self_supervised_training_reads_a_recording(tmp_path):
+    from test_export_ddd import frameset, record, rig, session
+
+    doc = rig()
+    rng = np.random.default_rng(3)
+    record(tmp_path / "rec", [frameset(rng, i, w=96, h=54) for i in range(3)], doc, session(doc, 96, 54))  # fmt: skip
+    settings = TrainSettings(**{**TINY, "mode": "self-supervised", "steps": 2}, ssl_crop=None, data=str(tmp_path / "rec"))  # fmt: skip
+    history = train(tmp_path / "rec.pt", settings)
+    run = history["runs"][-1]
+    assert run["steps"] == 2 and "recorded sets of" in run["data"]
+    assert run["settings"]["data"] == str(tmp_path / "rec")
+    # it resumes on the same data
+    history = train(tmp_path / "rec.pt", TrainSettings(**{**TINY, "steps": 3}), resume=True)
+    assert history["runs"][-1]["steps"] == 3
+    with pytest.raises(UserError, match="--mode self-supervised"):
+        train(tmp_path / "sup.pt", TrainSettings(**TINY, data=str(tmp_path / "rec")))
+    with pytest.raises(UserError, match="recording"):
+        train(tmp_path / "none.pt", TrainSettings(**{**TINY, "mode": "self-supervised"}, data=str(tmp_path)))  # fmt: skip

@@ -38,12 +38,16 @@ class Recorder:
         queue_sets: int = 16,
         min_free_gb: float = 1.0,
         max_gb: float | None = None,
+        max_write_mb_s: float | None = None,
     ) -> None:
         self.folder = folder
         self.every = max(1, every)
         self.allow_partial = allow_partial
         self.min_free_bytes = int(min_free_gb * 1e9)
         self.max_bytes = None if max_gb is None else int(max_gb * 1e9)
+        # a disk shared with others (a NAS, the system disk) gets at most this much
+        self.max_write_bytes_s = None if max_write_mb_s is None else max_write_mb_s * 1e6
+        self._write_due = 0.0  # monotonic time by which the bytes written so far are "paid"
         self._writer = RecordingWriter(
             folder, session, calibration_yaml, allow_partial=allow_partial,
             encoder_setup=lambda: lower_this_thread(RECORDER_NICE, "a recorder's PNG encoder"),
@@ -72,8 +76,8 @@ class Recorder:
         if fs.set_id % self.every:
             return
         with self._cond:
-            if self.state != "recording":
-                return
+            if self.state != "recording" or self._closing:
+                return  # closing writes what is queued, and no more: else it never ends
             self.offered += 1
             self._queue.push(fs)
             self._cond.notify()
@@ -117,6 +121,12 @@ class Recorder:
                     self.bytes += n
                 else:
                     self.partial_skipped += 1
+            if self.max_write_bytes_s and n:
+                # the sets that arrive meanwhile wait in the queue, and beyond it are dropped
+                self._write_due = (
+                    max(self._write_due, time.monotonic()) + n / self.max_write_bytes_s
+                )
+                time.sleep(max(0.0, self._write_due - time.monotonic()))
             if self.max_bytes is not None and self.bytes >= self.max_bytes:
                 self._stop("stopped", f"{self.folder}: reached --max-gb {self.max_bytes / 1e9:g} GB")  # fmt: skip
         try:

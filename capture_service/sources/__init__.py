@@ -22,14 +22,18 @@ def create_sources(config: ServiceConfig, devices: Any = None) -> list[CameraSou
         from capture_service.sources.realsense import create_realsense_sources
 
         return create_realsense_sources(config, devices)
+    if backends == {"replay"}:
+        from capture_service.sources.replay import create_replay_sources
+
+        return create_replay_sources(config)
     if backends == {"mock"}:
         from capture_service.sources.mock.rig import create_mock_sources
 
         return create_mock_sources(config)
-    unsupported = sorted(backends - {"mock", "realsense", "realsense-playback"})
+    unsupported = sorted(backends - {"mock", "realsense", "realsense-playback", "replay"})
     if unsupported:
         raise ConfigError(
             f"backend {unsupported[0]!r} is not available in this version; use mock, realsense "
             "or realsense-playback"
         )
-    raise ConfigError("mock cameras cannot be mixed with RealSense cameras in one rig")
+    raise ConfigError("one rig's cameras come from one kind of backend: mock, RealSense or replay")

@@ -61,6 +61,9 @@ class TrainSettings:
     validate_every: int = 500
     terms: tuple[str, ...] = ("photometric", "depth", "normal")  # self-supervised loss terms
     init: str | None = None  # start from this checkpoint or exported model
+    # self-supervised: the recorded sets (a recording, or an export in the paper's layout)
+    # instead of procedural worlds
+    data: str | None = None
     validation_crop: tuple[int, int] = (256, 320)  # (H, W) of each held-out frame's centre
 
 
@@ -188,6 +191,9 @@ def _machine() -> str:
 def _describe_data(s: TrainSettings) -> str:
     from capture_service.sources.mock.worlds import TRAIN_FAMILIES, TRAIN_NOISE
 
+    if s.data is not None:
+        window = f"one {s.ssl_crop[1]}x{s.ssl_crop[0]} window of " if s.ssl_crop else "whole "
+        return f"recorded sets of {s.data}: {window}every camera's view; no truth used"
     if s.mode == "supervised":
         how = f"random {s.crop}x{s.crop} crops of 640x360 views, against the clean depth"
     else:
@@ -212,6 +218,10 @@ def train(
     the checkpoint is written in each case. Returns the run's history."""
     if s.mode not in MODES:
         raise UserError(f"unknown training mode {s.mode!r}; choose from {', '.join(MODES)}")
+    if s.data is not None and s.mode != "self-supervised":
+        raise UserError(
+            "--data trains from recorded sets, which have no truth: pass --mode self-supervised"
+        )
     # what the run's record says it was: the command line, unless a caller names its own
     command = command or shlex.join(["capture-service", *sys.argv[1:]])
     torch.set_num_threads(s.threads)
@@ -266,21 +276,34 @@ def train(
     # the saved pool, rendered again (checkpoints from before pools were saved: a fresh one)
     saved_pool = state.get("pool") if state is not None else None
     run = history["runs"][-1]
-    if s.mode == "supervised":
-        # a new world every fourth step (four crops a step): rendering one costs a step's time
-        pool = WorldPool(rng, refresh_every=16, state=saved_pool)
-        loss_fn: Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]] = supervised_loss
+    pool: WorldPool | None = None
+    if s.data is not None:
+        from capture_service.recording.dataset import MultiViewDataset
+
+        dataset = MultiViewDataset(Path(s.data))
+        if len(dataset) == 0:
+            raise UserError(f"{s.data}: holds no complete set to train on; record some first")
+        log.info("training on %d recorded sets of %s (cameras %s)", len(dataset), s.data,
+                 ", ".join(dataset.cameras))  # fmt: skip
+        loss_fn: Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]] = _self_supervised(s.terms)
 
         def next_batch() -> Batch:
-            return pool.crops(s.batch, s.crop)
+            return world_batch(dataset[int(rng.integers(len(dataset)))], s.ssl_crop, rng)
+    elif s.mode == "supervised":
+        # a new world every fourth step (four crops a step): rendering one costs a step's time
+        crops = pool = WorldPool(rng, refresh_every=16, state=saved_pool)
+        loss_fn = supervised_loss
+
+        def next_batch() -> Batch:
+            return crops.crops(s.batch, s.crop)
     else:
-        pool = WorldPool(
+        worlds = pool = WorldPool(
             rng, width=s.ssl_width, height=s.ssl_height, refresh_every=2, state=saved_pool
         )
         loss_fn = _self_supervised(s.terms)
 
         def next_batch() -> Batch:
-            return world_batch(pool.draw(), s.ssl_crop, rng)
+            return world_batch(worlds.draw(), s.ssl_crop, rng)
 
     if state is not None:
         opt.load_state_dict(state["optimizer"])
@@ -320,7 +343,7 @@ def train(
             "state_dict": {k: v.contiguous() for k, v in model.state_dict().items()},
             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": step,
             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()},
-            "pool": pool.state(),
+            "pool": pool.state() if pool is not None else None,
             "curve": curve, "settings": asdict(s),
         }, out)  # fmt: skip
         write_curve(out, curve, f"{s.mode}, {s.form} form")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -15,6 +16,8 @@ from capture_service.transport.keys import Keys
 from capture_service.transport.wire import encode_image
 
 log = logging.getLogger(__name__)
+
+RequestHandler = Callable[[bytes], dict[str, Any]]  # a control request's payload -> its reply
 
 
 def _json(obj: Any) -> bytes:
@@ -34,6 +37,7 @@ class RigPublisher:
         denoised: bool = False,
         status_provider: Callable[[], dict[str, Any]] | None = None,
         config_provider: Callable[[], dict[str, Any]] | None = None,
+        record_control: tuple[RequestHandler, RequestHandler] | None = None,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -74,6 +78,12 @@ class RigPublisher:
             self._declared.append(
                 session.declare_queryable(keys.control("config"), self._answer(config_provider))
             )
+        if record_control is not None:
+            start, stop = record_control
+            for name, handler in (("record/start", start), ("record/stop", stop)):
+                self._declared.append(
+                    session.declare_queryable(keys.control(name), self._answer_request(handler))
+                )
         self._declared.append(session.liveliness().declare_token(keys.alive))
 
     def _publisher(self, key: str, cc: zenoh.CongestionControl) -> zenoh.Publisher:
@@ -94,6 +104,34 @@ class RigPublisher:
                 query.reply(query.key_expr, _json(provider()))
             except Exception:  # a failing answer must not take a Zenoh thread down
                 log.exception("answering %s failed", query.key_expr)
+
+        return reply
+
+    @staticmethod
+    def _answer_request(handler: RequestHandler) -> Callable[[zenoh.Query], None]:
+        """A request's handler runs on its own thread (stopping a recording waits for the
+        disk), one at a time; every request gets a JSON reply."""
+        lock = threading.Lock()
+
+        def work(query: zenoh.Query, payload: bytes) -> None:
+            with lock:
+                try:
+                    answer = handler(payload)
+                except Exception as exc:  # a bug must still answer, and not end the service
+                    log.exception("answering %s failed", query.key_expr)
+                    answer = {"ok": False, "error": f"internal error: {exc}"}
+            try:
+                query.reply(query.key_expr, _json(answer))
+            except Exception:
+                log.debug("the caller of %s is gone", query.key_expr, exc_info=True)
+            finally:
+                # the caller's get() ends when the query is finalised: at once, not whenever
+                # Python collects this object
+                query.drop()
+
+        def reply(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            threading.Thread(target=work, args=(query, payload), name="control", daemon=True).start()  # fmt: skip
 
         return reply
 
