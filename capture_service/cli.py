@@ -213,6 +213,34 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     export_ddd.set_defaults(handler=cmd_export_ddd)
 
+    calibrate = sub.add_parser(
+        "calibrate",
+        help="measure the cameras' poses from IR images of a ChArUco board (a recording, or "
+        "a running service) and write a calibration file (docs/calibration.md)",
+    )
+    calibrate.add_argument(
+        "--board", required=True, metavar="SPEC",
+        help="the board: charuco:SXxSY:SQUARE_M:MARKER_M:DICT, e.g. charuco:7x5:0.12:0.09:DICT_5X5_100",
+    )  # fmt: skip
+    calibrate.add_argument("--out", type=Path, required=True, metavar="FILE.yaml", help="the calibration file to write")  # fmt: skip
+    calibrate.add_argument(
+        "--recording", type=Path, metavar="DIR",
+        help="take the frame sets from a recording (default: live, from a running service)",
+    )  # fmt: skip
+    calibrate.add_argument(
+        "--calibration", type=Path, metavar="FILE.yaml",
+        help="the starting calibration (intrinsics, the reference camera's pose): default the "
+        "recording's, or live the one the service's cameras name, else the built-in rig",
+    )  # fmt: skip
+    calibrate.add_argument("--reference", metavar="CAMERA", help="the camera that keeps its pose (the file's first)")  # fmt: skip
+    calibrate.add_argument("--sets", type=int, default=30, metavar="N", help="live: frame sets to take (30)")  # fmt: skip
+    calibrate.add_argument("--interval", type=float, default=1.0, metavar="S", help="live: seconds between sets (1)")  # fmt: skip
+    calibrate.add_argument("--rig", default="*", help="live: the rig (the first that answers)")
+    calibrate.add_argument("--prefix", default="capture")
+    calibrate.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    _add_zenoh_flags(calibrate, "none")
+    calibrate.set_defaults(handler=cmd_calibrate)
+
     denoise = sub.add_parser(
         "denoise", help="a stand-alone denoise worker: subscribes raw, publishes denoised"
     )
@@ -673,6 +701,105 @@ def cmd_export_ddd(args: argparse.Namespace) -> int:
         f"paper's loader {summary.root}"
     )
     return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from capture_service.calibration import (
+        builtin_calibration_text,
+        parse_rig_calibration,
+    )
+    from capture_service.calibration.charuco import BoardSpec, calibrate_rig
+
+    board = BoardSpec.parse(args.board)
+    if args.out.exists() and not args.overwrite:
+        raise UserError(f"{args.out} exists; pass --overwrite to replace it, or choose another name")  # fmt: skip
+    if args.sets < 2 or args.interval < 0:
+        raise UserError("--sets needs at least 2 and --interval 0 s or more")
+    base_text: str | None = None
+    base_source = str(args.calibration)
+    if args.calibration is not None:
+        try:
+            base_text = args.calibration.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise UserError(f"{args.calibration}: cannot read it ({exc.strerror})") from None
+    if args.recording is not None:
+        from capture_service.recording.format import RecordingReader
+
+        if not args.recording.is_dir():
+            raise UserError(f"{args.recording}: no such folder; name a recording's folder")
+        reader = RecordingReader(args.recording)
+        if base_text is None:
+            base_text = reader.calibration_yaml or builtin_calibration_text()
+            base_source = f"{args.recording / 'calibration.yaml'}"
+        frames: Any = (
+            {cam: ir for cam, (_, ir, _) in s.load().items()}
+            for s in reader.sets()
+            if len(s.cameras) >= 2
+        )
+    else:
+        frames, named = _live_ir_sets(args)
+        if base_text is None and named is not None and Path(named).is_file():
+            base_text, base_source = Path(named).read_text(encoding="utf-8"), named
+        if base_text is None:
+            base_text, base_source = builtin_calibration_text(), "<built-in rig>"
+    base = parse_rig_calibration(base_text, base_source)
+    tty = sys.stderr.isatty()
+
+    def progress(stage: str, done: int, total: int | None) -> None:
+        if tty:
+            of = f"/{total}" if total else ""
+            print(f"\r{stage}: {done}{of}   ", end="", file=sys.stderr)
+
+    result = calibrate_rig(frames, board, base, reference=args.reference, progress=progress)
+    if tty:
+        print(file=sys.stderr)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_name(args.out.name + ".tmp")
+    tmp.write_text(result.to_yaml(base_text), encoding="utf-8")
+    os.replace(tmp, args.out)
+    print(result.report())
+    print(f"wrote {args.out}; point the config's `calibration:` at it")
+    return 0
+
+
+def _live_ir_sets(args: argparse.Namespace) -> tuple[list[dict[str, Any]], str | None]:
+    """`--sets` synchronised IR sets from a running service, one per `--interval` seconds, and
+    the calibration file its cameras name."""
+    from capture_service.client import CaptureClient, ImageMessage
+
+    key = f"{args.prefix}/{args.rig}/*/ir"
+    sets: list[dict[str, Any]] = []
+    with CaptureClient(args.connect, args.listen, args.zenoh_config, prefix=args.prefix) as client:
+        statuses = client.status(args.rig, timeout=5.0)
+        if not statuses:
+            endpoints = ", ".join(args.connect or ["tcp/127.0.0.1:7447"])
+            raise UserError(f"calibrate: no capture service answered on {endpoints}; start one, or pass --recording DIR")  # fmt: skip
+        rig = statuses[0]["rig"]
+        cameras = sorted(statuses[0]["cameras"])
+        info = client.camera_info(rig, cameras[0]) or {}
+        stream = client.subscribe(f"{args.prefix}/{rig}/*/ir", buffer=4 * len(cameras) + 8)
+        pending: dict[int, dict[str, Any]] = {}
+        next_take = time.monotonic()
+        deadline = time.monotonic() + 30 + args.sets * (args.interval + 1)
+        while len(sets) < args.sets:
+            if time.monotonic() > deadline:
+                raise UserError(f"calibrate: {len(sets)} of {args.sets} complete IR sets arrived on {key}; is every camera streaming?")  # fmt: skip
+            msg = stream.get(timeout=0.5)
+            if not isinstance(msg, ImageMessage) or time.monotonic() < next_take:
+                continue
+            group = pending.setdefault(msg.meta["set"], {})
+            group[msg.meta["camera"]] = msg.image.copy()
+            if len(group) == len(cameras):
+                sets.append(group)
+                pending.clear()
+                next_take = time.monotonic() + args.interval
+                if sys.stderr.isatty():
+                    print(f"\rframe sets: {len(sets)}/{args.sets}", end="", file=sys.stderr)
+            elif len(pending) > 8:
+                pending.pop(min(pending))
+    if sys.stderr.isatty():
+        print(file=sys.stderr)
+    return sets, info.get("calibration") or None
 
 
 def cmd_denoise(args: argparse.Namespace) -> int:

@@ -157,6 +157,24 @@ class CameraConfig(_Model):
 class MockRigConfig(_Model):
     seed: int = Field(0, description="Seeds the scene, noise and timing: equal seeds, equal runs.")
     truth: bool = Field(False, description="Also publish the clean depth as depth/truth.")
+    board: str | None = Field(
+        None,
+        description="A ChArUco board SPEC (charuco:SXxSY:SQUARE_M:MARKER_M:DICT) carried "
+        "through the capture volume for calibration (docs/calibration.md); the emitters are "
+        "off while it is there, as for a real calibration.",
+    )
+
+    @model_validator(mode="after")
+    def _check_board(self) -> MockRigConfig:
+        if self.board is not None:
+            # imported here: the board's module loads OpenCV, which most commands never need
+            from capture_service.calibration.charuco import BoardSpec
+
+            try:
+                BoardSpec.parse(self.board)
+            except ValueError as exc:  # the message names the expected form
+                raise ValueError(f"board: {exc}") from None
+        return self
 
 
 class DenoiserConfig(_Model):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cv2
 import numba
 import numpy as np
@@ -23,10 +25,16 @@ F32 = npt.NDArray[np.float32]
 U16 = npt.NDArray[np.uint16]
 U8 = npt.NDArray[np.uint8]
 
+if TYPE_CHECKING:  # board.py takes this module's shading: imported here only for types
+    from capture_service.sources.mock.board import MockBoard
+
 AMBIENT_IR = 0.18  # share of IR light not from the emitters
 EMITTER_RANGE_M = 2.2  # distance at which the projected dots have fallen to half brightness
 IR_GAIN = 2.6  # exposure: maps scene radiance to the 8-bit range
 NO_SURFACE = 0  # depth value where a ray hits nothing measurable
+# the dot texture of a projector that is off: every lookup (`projected_dot`) gives 0, and the
+# compiled kernels take it as they take the real one
+NO_DOTS = np.zeros((1, 1), np.float32)
 
 
 class CameraRenderer:
@@ -37,9 +45,16 @@ class CameraRenderer:
     """
 
     def __init__(
-        self, scene: Scene, intrinsics: Intrinsics, T_rig_camera: npt.NDArray[np.float64]
+        self,
+        scene: Scene,
+        intrinsics: Intrinsics,
+        T_rig_camera: npt.NDArray[np.float64],
+        board: MockBoard | None = None,
+        emitter: bool = True,
     ) -> None:
         self.scene = scene
+        self.board = board  # a calibration board in front of the scene (mock.board)
+        self.emitter = emitter  # False: the dot projector is off, ambient light alone
         self.intrinsics = intrinsics
         self.T = T_rig_camera
         self.origin = T_rig_camera[:3, 3].copy()
@@ -61,7 +76,7 @@ class CameraRenderer:
 
     def _shade(self, dist: F32, albedo: F32, cos: F32, dirs: F32) -> F32:
         points = self.origin.astype(np.float32) + dirs * dist[..., None]
-        dots = dot_pattern(points)
+        dots = dot_pattern(points) if self.emitter else np.zeros_like(dist)
         falloff = 1.0 / (1.0 + np.square(dist / EMITTER_RANGE_M))
         light = IR_GAIN * (
             AMBIENT_IR * (0.4 + 0.6 * cos) + 1.6 * dots * falloff * (0.3 + 0.7 * cos)
@@ -73,9 +88,12 @@ class CameraRenderer:
         depth: U16 = self.static_depth.copy()
         ir = np.array(self.static_ir, dtype=np.uint8)  # a copy
         k = self.intrinsics
+        dots = _dot_texture() if self.emitter else NO_DOTS
+        if self.board is not None:  # before the moving shapes, which may pass in front of it
+            self.board.draw(t, k, self.R, self.origin, depth, ir, dots)
         _draw_shapes(
             self.R, self.origin, k.fx, k.fy, k.cx, k.cy, shape_table(self.scene.primitives(t)),
-            depth, ir, _dot_texture(), PROJECTOR_POS, _TEX / _TEX_SPAN,
+            depth, ir, dots, PROJECTOR_POS, _TEX / _TEX_SPAN,
         )  # fmt: skip
         return depth, ir
 

@@ -21,9 +21,11 @@ import numpy as np
 import numpy.typing as npt
 
 from capture_service.calibration import CameraCalibration, load_rig_calibration
+from capture_service.calibration.charuco import BoardSpec
 from capture_service.config import CameraConfig, ServiceConfig
 from capture_service.frames import CameraInfo, Frame
 from capture_service.sources.base import CameraSource, DeviceLost, DeviceUnavailable, GlobalClock
+from capture_service.sources.mock.board import MockBoard
 from capture_service.sources.mock.d415 import D415DepthModel
 from capture_service.sources.mock.render import CameraRenderer
 from capture_service.sources.mock.scene import Scene
@@ -60,6 +62,12 @@ class MockRig:
         self.seed = config.mock.seed
         self.calibration = load_rig_calibration(config.calibration)
         self.scene = Scene(self.seed)
+        # a calibration board in front of the scene (mock.board); the emitters are off then
+        self.board = (
+            MockBoard(BoardSpec.parse(config.mock.board), self.seed)
+            if config.mock.board is not None
+            else None
+        )
         self.period_ns = 1e9 / config.fps
         self._render_cond = threading.Condition()
         self._render_threads: list[threading.Thread] = []
@@ -157,6 +165,14 @@ class MockRig:
     def scene_time_s(self, t_capture_ns: int) -> float:
         return (t_capture_ns - self.start_ns) / 1e9
 
+    def board_pose(self, t_capture_ns: int) -> npt.NDArray[np.float64] | None:
+        """T_rig_board `(4, 4)` of the calibration board at a capture time (host monotonic
+        ns, as in `MockFrame.t_capture_ns`); None without a board. The board frame is OpenCV's
+        ChArUco frame (origin at the pattern's top-left corner, x right, y down, z into it)."""
+        if self.board is None:
+            return None
+        return self.board.pose(self.scene_time_s(t_capture_ns))
+
 
 class MockCamera(CameraSource):
     """One simulated D415."""
@@ -240,9 +256,19 @@ class MockCamera(CameraSource):
     def prepare(self) -> None:
         """Cast the static scene and set up the sensor model (a few hundred ms per camera)."""
         intr = self.info.intrinsics
-        self._renderer = CameraRenderer(self.rig.scene, intr, self.info.T_rig_camera)
+        board = self.rig.board
+        self._renderer = CameraRenderer(
+            self.rig.scene, intr, self.info.T_rig_camera, board=board, emitter=board is None
+        )
         self._model = D415DepthModel(intr.fx, intr.width, intr.height, self.config.preset)
         self.capture(0)  # compiles the kernels on first use
+
+    def board_pose(self, j: int) -> npt.NDArray[np.float64] | None:
+        """T_rig_board `(4, 4)` as frame j shows it (the board is drawn at the nominal trigger
+        time, like the rest of the scene); None without a board."""
+        if self.rig.board is None:
+            return None
+        return self.rig.board.pose(self.rig.scene_time_s(self.trigger_time_ns(j)))
 
     def capture(self, j: int) -> MockFrame:
         """Simulate trigger j: the frame's pixels, its exact capture time and its faults."""
