@@ -1,0 +1,775 @@
+"""The rig's depth streams as ROS 2 topics, published the way rmw_zenoh_cpp publishes them.
+
+A ROS 2 node on rmw_zenoh (``RMW_IMPLEMENTATION=rmw_zenoh_cpp``) whose Zenoh router reaches
+the service's session sees these topics as if a ROS 2 camera driver published them: `ros2
+topic list/echo`, rviz and image pipelines work without a bridge. What goes on the wire is
+rmw_zenoh's own format (rmw_zenoh_cpp >= 0.2.4 on Jazzy, Kilted, Rolling >= 0.6.0;
+docs/ros2.md):
+
+- data key ``<domain>/<topic without the leading />/<DDS type name>/<RIHS01 type hash>``;
+- payload: the message in CDR (XCDR1, little-endian) after its 4-byte encapsulation header;
+- attachment: 33 bytes, int64 LE sequence number (per publisher, from 1), int64 LE source
+  timestamp (ns since the epoch), 0x10 (the GID's length), the 16-byte publisher GID;
+- liveliness tokens under ``@ros2_lv`` for the node and for every publisher, with its QoS.
+
+Images are serialised here by hand (a header and the pixels in one copy); camera info and
+TF messages too, as they are small. The tests check every byte against rosbags.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import re
+import struct
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import zenoh
+import zenoh.ext
+
+from capture_service.frames import CameraInfo, Frame, Intrinsics, check_z16
+
+log = logging.getLogger(__name__)
+
+NODE_NAME = "capture_service"
+ADMIN_SPACE = "@ros2_lv"  # rmw_zenoh's liveliness prefix (a hermetic Zenoh namespace)
+
+
+@dataclass(frozen=True)
+class RosType:
+    """A ROS 2 message type as rmw_zenoh names it in keys and tokens."""
+
+    name: str  # sensor_msgs/msg/Image
+    type_hash: str  # RIHS01_<sha256 of the type description>, as rosidl computes it
+
+    @property
+    def dds_name(self) -> str:
+        """sensor_msgs::msg::dds_::Image_ (the name rmw_zenoh puts in keys)."""
+        package, kind, name = self.name.split("/")
+        return f"{package}::{kind}::dds_::{name}_"
+
+
+# The hashes are rosidl's (REP-2016), the same for Humble..Rolling for these types; the
+# tests recompute them with rosbags.
+IMAGE = RosType(
+    "sensor_msgs/msg/Image",
+    "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47",
+)
+CAMERA_INFO = RosType(
+    "sensor_msgs/msg/CameraInfo",
+    "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275",
+)
+TF_MESSAGE = RosType(
+    "tf2_msgs/msg/TFMessage",
+    "RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087",
+)
+
+# rmw's QoS enums (rmw/types.h)
+RELIABLE, BEST_EFFORT = 1, 2
+TRANSIENT_LOCAL, VOLATILE = 1, 2
+KEEP_LAST, KEEP_ALL = 1, 2
+
+
+@dataclass(frozen=True)
+class Qos:
+    """The QoS of a publisher after rmw_zenoh resolved its system defaults; deadline,
+    lifespan and liveliness stay at rmw_zenoh's defaults (infinite, automatic)."""
+
+    reliability: int = RELIABLE
+    durability: int = VOLATILE
+    history: int = KEEP_LAST
+    depth: int = 42  # what rmw_zenoh gives a depth of 0 (SYSTEM_DEFAULT)
+
+    def keyexpr(self) -> str:
+        """rmw_zenoh's qos_to_keyexpr: each field empty where it equals rmw_zenoh's default
+        (reliable, volatile, keep-last 42), so the all-default QoS is ``::,:,:,:,,``."""
+
+        def part(value: int, default: int) -> str:
+            return "" if value == default else str(value)
+
+        return (
+            f"{part(self.reliability, RELIABLE)}:{part(self.durability, VOLATILE)}:"
+            f"{part(self.history, KEEP_LAST)},{part(self.depth, 42)}:,:,:,,"
+        )
+
+
+# realsense-ros's defaults: images SYSTEM_DEFAULT (what rmw_zenoh resolves to reliable,
+# volatile, keep-last 42), camera info DEFAULT (keep-last 10); /tf_static as tf2_ros's
+# StaticBroadcasterQoS (transient local, depth 1), so late joiners get the poses.
+IMAGE_QOS = Qos()
+INFO_QOS = Qos(depth=10)
+TF_STATIC_QOS = Qos(durability=TRANSIENT_LOCAL, depth=1)
+
+# topic kinds, per camera below /<rig>/<camera>/ (realsense-ros's names), and the rig's
+TOPIC_DEPTH = "depth/image_rect_raw"
+TOPIC_DENOISED = "depth/denoised"
+TOPIC_INFO = "depth/camera_info"
+TOPIC_IR = "infra1/image_rect_raw"
+TOPIC_TF_STATIC = "tf_static"
+TOPICS = frozenset({TOPIC_DEPTH, TOPIC_DENOISED, TOPIC_INFO, TOPIC_IR, TOPIC_TF_STATIC})
+
+
+# --- names, keys and tokens ------------------------------------------------------------------
+
+_NOT_IN_ROS_NAME = re.compile(r"[^A-Za-z0-9_]")
+
+
+def ros_name(name: str) -> str:
+    """A config name (letters, digits, `_`, `-`) as a ROS name token: `-` becomes `_`, and a
+    name that starts with a digit gets a leading `_` (ROS tokens must not)."""
+    out = _NOT_IN_ROS_NAME.sub("_", name)
+    return f"_{out}" if out[:1].isdigit() else out
+
+
+def mangle(name: str) -> str:
+    """rmw_zenoh's mangle_name: every `/` becomes `%` (a token chunk cannot hold `/`)."""
+    return name.replace("/", "%")
+
+
+def topic_keyexpr(domain_id: int, topic: str, ros_type: RosType) -> str:
+    """The key rmw_zenoh publishes a topic's samples on."""
+    return f"{domain_id}/{topic.strip('/')}/{ros_type.dds_name}/{ros_type.type_hash}"
+
+
+def node_token(
+    domain_id: int, zid: str, node_id: int, namespace: str, node: str, enclave: str = "/"
+) -> str:
+    """``@ros2_lv/<domain>/<zid>/<node id>/<node id>/NN/<enclave>/<namespace>/<node>``."""
+    return (
+        f"{ADMIN_SPACE}/{domain_id}/{zid}/{node_id}/{node_id}/NN/"
+        f"{mangle(enclave)}/{mangle(namespace)}/{mangle(node)}"
+    )
+
+
+def publisher_token(
+    domain_id: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    namespace: str,
+    node: str,
+    topic: str,
+    ros_type: RosType,
+    qos: Qos,
+    enclave: str = "/",
+) -> str:
+    """A publisher's token: the node's chunks, then topic, type, type hash and QoS."""
+    return (
+        f"{ADMIN_SPACE}/{domain_id}/{zid}/{node_id}/{entity_id}/MP/"
+        f"{mangle(enclave)}/{mangle(namespace)}/{mangle(node)}/"
+        f"{mangle(topic)}/{mangle(ros_type.dds_name)}/{mangle(ros_type.type_hash)}/{qos.keyexpr()}"
+    )
+
+
+def gid_of(token: str) -> bytes:
+    """An entity's GID as rmw_zenoh derives it: XXH3-128 of its liveliness token, the low
+    64 bits then the high 64 bits, little-endian. Graph queries (`ros2 topic info -v`) show
+    this GID, and the attachment carries the same."""
+    low, high = xxh3_128(token.encode())
+    return low.to_bytes(8, "little") + high.to_bytes(8, "little")
+
+
+_ATTACHMENT = struct.Struct("<qqB")
+
+
+def attachment(sequence_number: int, source_timestamp_ns: int, gid: bytes) -> bytes:
+    """rmw_zenoh's AttachmentData as zenoh-ext serialises it: two int64 and a 16-byte array
+    (a sequence, so with its LEB128 length, one byte 0x10, in front)."""
+    return _ATTACHMENT.pack(sequence_number, source_timestamp_ns, len(gid)) + gid
+
+
+# --- CDR -------------------------------------------------------------------------------------
+
+CDR_LE = b"\x00\x01\x00\x00"  # encapsulation: CDR, little-endian, no options
+
+
+class _Cdr:
+    """A little-endian XCDR1 writer: every primitive aligned to its size, counted from the
+    end of the encapsulation header (what Fast-CDR and rosbags do)."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(CDR_LE)
+
+    def _align(self, n: int) -> None:
+        pad = -(len(self.buf) - 4) % n
+        if pad:
+            self.buf += b"\x00" * pad
+
+    def u8(self, v: int) -> None:
+        self.buf.append(v)
+
+    def u32(self, v: int) -> None:
+        self._align(4)
+        self.buf += struct.pack("<I", v)
+
+    def i32(self, v: int) -> None:
+        self._align(4)
+        self.buf += struct.pack("<i", v)
+
+    def f64s(self, values: Iterable[float]) -> None:
+        vals = [float(v) for v in values]
+        if vals:
+            self._align(8)
+            self.buf += struct.pack(f"<{len(vals)}d", *vals)
+
+    def string(self, s: str) -> None:
+        raw = s.encode()
+        self.u32(len(raw) + 1)
+        self.buf += raw + b"\x00"
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        """std_msgs/Header: builtin_interfaces/Time (int32 sec, uint32 nanosec), frame_id."""
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        self.i32(sec)
+        self.u32(nanosec)
+        self.string(frame_id)
+
+
+def image_cdr(stamp_ns: int, frame_id: str, image: npt.NDArray[Any], encoding: str) -> bytes:
+    """sensor_msgs/msg/Image for a (H, W) uint16 (16UC1) or uint8 (mono8) image, with its
+    encapsulation header. The pixels are copied once, straight into the message."""
+    pixels = np.ascontiguousarray(image, dtype=image.dtype.newbyteorder("<"))
+    height, width = pixels.shape[:2]
+    cdr = _Cdr()
+    cdr.header(stamp_ns, frame_id)
+    cdr.u32(height)
+    cdr.u32(width)
+    cdr.string(encoding)
+    cdr.u8(0)  # is_bigendian
+    cdr.u32(pixels.nbytes // height if height else 0)  # step: a row, no padding
+    cdr.u32(pixels.nbytes)  # data: uint8[], its length then the bytes
+    return b"".join((cdr.buf, pixels.data))
+
+
+def distortion(intrinsics: Intrinsics) -> tuple[str, list[float]]:
+    """The ROS distortion model and D for librealsense's model, as realsense-ros maps them:
+    Kannala-Brandt to `equidistant` (4 coefficients), every other model to `plumb_bob`
+    (k1, k2, p1, p2, k3: librealsense's Brown-Conrady order)."""
+    coeffs = [float(c) for c in intrinsics.coeffs]
+    if intrinsics.model == "kannala_brandt4":
+        return "equidistant", (coeffs + [0.0] * 4)[:4]
+    return "plumb_bob", (coeffs + [0.0] * 5)[:5]
+
+
+def camera_info_cdr(stamp_ns: int, frame_id: str, intrinsics: Intrinsics) -> bytes:
+    """sensor_msgs/msg/CameraInfo of a rectified stream (depth and IR of a D415 are):
+    K from fx, fy, cx, cy; R identity; P = [K | 0]; no binning, no ROI."""
+    k = intrinsics
+    model, d = distortion(k)
+    cdr = _Cdr()
+    cdr.header(stamp_ns, frame_id)
+    cdr.u32(k.height)
+    cdr.u32(k.width)
+    cdr.string(model)
+    cdr.u32(len(d))
+    cdr.f64s(d)
+    cdr.f64s([k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0])  # K
+    cdr.f64s([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])  # R
+    cdr.f64s([k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0])  # P
+    cdr.u32(0)  # binning_x
+    cdr.u32(0)  # binning_y
+    for _ in range(4):  # roi: x_offset, y_offset, height, width
+        cdr.u32(0)
+    cdr.u8(0)  # roi.do_rectify
+    return bytes(cdr.buf)
+
+
+@dataclass(frozen=True)
+class Transform:
+    """One geometry_msgs/TransformStamped: the pose of `child` in `parent`."""
+
+    parent: str
+    child: str
+    translation: tuple[float, float, float]
+    rotation: tuple[float, float, float, float]  # x, y, z, w
+
+
+def quaternion(rotation: npt.NDArray[np.float64]) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a 3x3 rotation matrix, w >= 0 (Shepperd's method: stable near 180°)."""
+    m = np.asarray(rotation, dtype=np.float64)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * np.sqrt(trace + 1.0)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
+    arr = np.array(q) / np.linalg.norm(q)
+    if arr[3] < 0:
+        arr = -arr
+    return (float(arr[0]), float(arr[1]), float(arr[2]), float(arr[3]))
+
+
+def tf_message_cdr(stamp_ns: int, transforms: list[Transform]) -> bytes:
+    """tf2_msgs/msg/TFMessage: every transform with the same stamp."""
+    cdr = _Cdr()
+    cdr.u32(len(transforms))
+    for t in transforms:
+        cdr.header(stamp_ns, t.parent)
+        cdr.string(t.child)
+        cdr.f64s(t.translation)
+        cdr.f64s(t.rotation)
+    return bytes(cdr.buf)
+
+
+# --- XXH3-128 (rmw_zenoh's GIDs) -------------------------------------------------------------
+# A port of the portable XXH3_128bits (seed 0, default secret) that rmw_zenoh carries as
+# simplified_xxhash3.cpp; it runs once per publisher, so speed does not matter here.
+
+_M64 = (1 << 64) - 1
+_P32_1, _P32_2, _P32_3 = 0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D
+_P64_1, _P64_2, _P64_3 = 0x9E3779B185EBCA87, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9
+_P64_4, _P64_5 = 0x85EBCA77C2B2AE63, 0x27D4EB2F165667C5
+_PRIME_MX1, _PRIME_MX2 = 0x165667919E3779F9, 0x9FB21C651E98DF25
+_SECRET = bytes.fromhex(
+    "b8fe6c3923a44bbe7c01812cf721ad1cded46de9839097db7240a4a4b7b3671f"
+    "cb79e64eccc0e578825ad07dccff7221b8084674f743248ee03590e6813a264c"
+    "3c2852bb91c300cb88d0658b1b532ea371644897a20df94e3819ef46a9deacd8"
+    "a8fa763fe39c343ff9dcbbc7c70b4f1d8a51e04bcdb45931c89f7ec9d9787364"
+    "eac5ac8334d3ebc3c581a0fffa1363eb170ddd51b7f0da49d316552629d4689e"
+    "2b16be587d47a1fc8ff8b8d17ad031ce45cb3a8f95160428afd7fbcabb4b407e"
+)
+
+
+def _r64(b: bytes, i: int) -> int:
+    return int.from_bytes(b[i : i + 8], "little")
+
+
+def _r32(b: bytes, i: int) -> int:
+    return int.from_bytes(b[i : i + 4], "little")
+
+
+def _fold64(a: int, b: int) -> int:
+    p = a * b
+    return (p & _M64) ^ (p >> 64)
+
+
+def _avalanche(h: int) -> int:
+    h ^= h >> 37
+    h = (h * _PRIME_MX1) & _M64
+    return h ^ (h >> 32)
+
+
+def _xxh64_avalanche(h: int) -> int:
+    h ^= h >> 33
+    h = (h * _P64_2) & _M64
+    h ^= h >> 29
+    h = (h * _P64_3) & _M64
+    return h ^ (h >> 32)
+
+
+def _mix16(d: bytes, i: int, s: int) -> int:
+    return _fold64(_r64(d, i) ^ _r64(_SECRET, s), _r64(d, i + 8) ^ _r64(_SECRET, s + 8))
+
+
+def _mix32(acc: tuple[int, int], d: bytes, i1: int, i2: int, s: int) -> tuple[int, int]:
+    lo, hi = acc
+    lo = (lo + _mix16(d, i1, s)) & _M64
+    lo ^= (_r64(d, i2) + _r64(d, i2 + 8)) & _M64
+    hi = (hi + _mix16(d, i2, s + 16)) & _M64
+    hi ^= (_r64(d, i1) + _r64(d, i1 + 8)) & _M64
+    return lo, hi
+
+
+def _finish_mid(acc: tuple[int, int], n: int) -> tuple[int, int]:
+    lo, hi = acc
+    h_lo = (lo + hi) & _M64
+    h_hi = (lo * _P64_1 + hi * _P64_4 + n * _P64_2) & _M64
+    return _avalanche(h_lo), (-_avalanche(h_hi)) & _M64
+
+
+def _xxh3_long(d: bytes, n: int) -> tuple[int, int]:
+    acc = [_P32_3, _P64_1, _P64_2, _P64_3, _P64_4, _P32_2, _P64_5, _P32_1]
+
+    def accumulate(inp: int, sec: int) -> None:
+        for lane in range(8):
+            value = _r64(d, inp + 8 * lane)
+            key = value ^ _r64(_SECRET, sec + 8 * lane)
+            acc[lane ^ 1] = (acc[lane ^ 1] + value) & _M64
+            acc[lane] = (acc[lane] + (key & 0xFFFFFFFF) * (key >> 32)) & _M64
+
+    stripes_per_block = (len(_SECRET) - 64) // 8
+    block_len = 64 * stripes_per_block
+    blocks = (n - 1) // block_len
+    for b in range(blocks):
+        for s in range(stripes_per_block):
+            accumulate(b * block_len + s * 64, s * 8)
+        for lane in range(8):  # scramble
+            a = acc[lane]
+            a ^= a >> 47
+            a ^= _r64(_SECRET, len(_SECRET) - 64 + 8 * lane)
+            acc[lane] = (a * _P32_1) & _M64
+    for s in range(((n - 1) - block_len * blocks) // 64):
+        accumulate(blocks * block_len + s * 64, s * 8)
+    accumulate(n - 64, len(_SECRET) - 64 - 7)
+
+    def merge(sec: int, start: int) -> int:
+        r = start
+        for i in range(4):
+            key = sec + 16 * i
+            r += _fold64(acc[2 * i] ^ _r64(_SECRET, key), acc[2 * i + 1] ^ _r64(_SECRET, key + 8))
+        return _avalanche(r & _M64)
+
+    return merge(11, (n * _P64_1) & _M64), merge(len(_SECRET) - 64 - 11, ~(n * _P64_2) & _M64)
+
+
+def xxh3_128(d: bytes) -> tuple[int, int]:
+    """XXH3_128bits(d) as (low64, high64)."""
+    n = len(d)
+    if n == 0:
+        return (
+            _xxh64_avalanche(_r64(_SECRET, 64) ^ _r64(_SECRET, 72)),
+            _xxh64_avalanche(_r64(_SECRET, 80) ^ _r64(_SECRET, 88)),
+        )
+    if n <= 3:
+        combined_l = (d[0] << 16) | (d[n >> 1] << 24) | d[n - 1] | (n << 8)
+        swapped = int.from_bytes(combined_l.to_bytes(4, "little"), "big")
+        combined_h = ((swapped << 13) | (swapped >> 19)) & 0xFFFFFFFF
+        return (
+            _xxh64_avalanche(combined_l ^ (_r32(_SECRET, 0) ^ _r32(_SECRET, 4))),
+            _xxh64_avalanche(combined_h ^ (_r32(_SECRET, 8) ^ _r32(_SECRET, 12))),
+        )
+    if n <= 8:
+        keyed = (_r32(d, 0) + (_r32(d, n - 4) << 32)) ^ (_r64(_SECRET, 16) ^ _r64(_SECRET, 24))
+        m = keyed * ((_P64_1 + (n << 2)) & _M64)
+        lo, hi = m & _M64, m >> 64
+        hi = (hi + (lo << 1)) & _M64
+        lo ^= hi >> 3
+        lo ^= lo >> 35
+        lo = (lo * _PRIME_MX2) & _M64
+        lo ^= lo >> 28
+        return lo, _avalanche(hi)
+    if n <= 16:
+        input_hi = _r64(d, n - 8)
+        m = (_r64(d, 0) ^ input_hi ^ _r64(_SECRET, 32) ^ _r64(_SECRET, 40)) * _P64_1
+        lo, hi = m & _M64, m >> 64
+        lo = (lo + ((n - 1) << 54)) & _M64
+        input_hi ^= _r64(_SECRET, 48) ^ _r64(_SECRET, 56)
+        hi = (hi + input_hi + (input_hi & 0xFFFFFFFF) * (_P32_2 - 1)) & _M64
+        lo ^= int.from_bytes(hi.to_bytes(8, "little"), "big")
+        h = lo * _P64_2
+        h_lo, h_hi = h & _M64, ((h >> 64) + hi * _P64_2) & _M64
+        return _avalanche(h_lo), _avalanche(h_hi)
+    acc = ((n * _P64_1) & _M64, 0)
+    if n <= 128:
+        if n > 32:
+            if n > 64:
+                if n > 96:
+                    acc = _mix32(acc, d, 48, n - 64, 96)
+                acc = _mix32(acc, d, 32, n - 48, 64)
+            acc = _mix32(acc, d, 16, n - 32, 32)
+        return _finish_mid(_mix32(acc, d, 0, n - 16, 0), n)
+    if n <= 240:
+        for i in range(32, 160, 32):
+            acc = _mix32(acc, d, i - 32, i - 16, i - 32)
+        acc = (_avalanche(acc[0]), _avalanche(acc[1]))
+        for i in range(160, n + 1, 32):
+            acc = _mix32(acc, d, i - 32, i - 16, 3 + i - 160)
+        return _finish_mid(_mix32(acc, d, n - 16, n - 32, 136 - 17 - 16), n)
+    return _xxh3_long(d, n)
+
+
+# --- publishing ------------------------------------------------------------------------------
+
+# rmw_zenoh numbers a context's nodes and entities from one counter; one per session here,
+# so two publishers on one session never share an id
+_entity_ids: dict[str, itertools.count[int]] = {}
+_entity_ids_lock = threading.Lock()
+
+
+def _next_entity_id(zid: str) -> int:
+    with _entity_ids_lock:
+        return next(_entity_ids.setdefault(zid, itertools.count()))
+
+
+class _Topic:
+    """One ROS 2 publisher: its Zenoh publisher, token, GID and sequence numbers."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        token_key: str,
+        qos: Qos,
+    ) -> None:
+        self.key = key
+        self.token_key = token_key
+        self.gid = gid_of(token_key)
+        self._seq = 1  # rmw_zenoh's first message is 1
+        self._lock = threading.Lock()  # sequence numbers in the order the samples leave
+        # rmw_zenoh: drop under congestion unless keep-all; transient local through an
+        # advanced publisher with a cache of `depth` samples that late subscribers query
+        self._pub: Any
+        if qos.durability == TRANSIENT_LOCAL:
+            self._pub = zenoh.ext.declare_advanced_publisher(
+                session,
+                key,
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.RELIABLE,
+                cache=zenoh.ext.CacheConfig(qos.depth),
+                # rmw_zenoh's reliable + transient local: 500 ms sporadic heartbeats
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                    heartbeat=None, sporadic_heartbeat=0.5
+                ),
+                publisher_detection=True,
+            )
+        else:
+            self._pub = session.declare_publisher(
+                key,
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.RELIABLE
+                if qos.reliability == RELIABLE
+                else zenoh.Reliability.BEST_EFFORT,
+            )
+        # the token last: the graph announces a publisher that can already publish
+        self._token = session.liveliness().declare_token(token_key)
+
+    def put(self, payload: bytes) -> None:
+        with self._lock:
+            seq = self._seq
+            self._seq += 1
+            self._pub.put(payload, attachment=attachment(seq, time.time_ns(), self.gid))
+
+    def close(self) -> None:
+        for entity in (self._token, self._pub):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with the session
+                log.debug("undeclare failed", exc_info=True)
+
+
+class Ros2Publisher:
+    """One ROS 2 node, `/<rig>/capture_service`, publishing each camera's depth, denoised
+    depth, IR and camera info, and the rig's poses on /tf_static.
+
+    `topics` picks which kinds to publish (`TOPICS`; default all, and `depth/denoised`
+    only with `denoised`). Camera info goes out with every raw frame, stamped like it, as
+    realsense-ros does: image pipelines pair an image with the info of the same stamp.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        rig: str,
+        cameras: list[CameraInfo],
+        domain_id: int = 0,
+        denoised: bool = True,
+        topics: set[str] | None = None,
+    ) -> None:
+        if not 0 <= domain_id <= 232:
+            raise ValueError(f"ROS_DOMAIN_ID must be in 0..232, not {domain_id}")
+        wanted = set(TOPICS if topics is None else topics)
+        unknown = wanted - TOPICS
+        if unknown:
+            raise ValueError(
+                f"unknown ROS 2 topic kinds {sorted(unknown)}; choose from {sorted(TOPICS)}"
+            )
+        if not denoised:
+            wanted.discard(TOPIC_DENOISED)
+        self.topics = frozenset(wanted)
+        self.session = session
+        self.domain_id = domain_id
+        self.rig = ros_name(rig)
+        self.namespace = f"/{self.rig}"
+        self._ros_cameras = {c.name: ros_name(c.name) for c in cameras}
+        if len(set(self._ros_cameras.values())) != len(self._ros_cameras):
+            raise ValueError(
+                f"camera names {sorted(self._ros_cameras)} collide as ROS names "
+                f"{sorted(self._ros_cameras.values())}"
+            )
+        self._infos = {c.name: c for c in cameras}
+        self._info_body: dict[tuple[str, Intrinsics], bytes] = {}  # camera info less its header
+        self._lock = threading.Lock()
+        self._closed = False
+        self.zid = str(session.info.zid())
+        self.node_id = _next_entity_id(self.zid)
+        self.node_token = node_token(domain_id, self.zid, self.node_id, self.namespace, NODE_NAME)
+        self._node_token = session.liveliness().declare_token(self.node_token)
+        self._topics: dict[tuple[str, str], _Topic] = {}  # (camera or "", kind)
+        try:
+            for cam in cameras:
+                for kind, ros_type, qos in (
+                    (TOPIC_DEPTH, IMAGE, IMAGE_QOS),
+                    (TOPIC_DENOISED, IMAGE, IMAGE_QOS),
+                    (TOPIC_INFO, CAMERA_INFO, INFO_QOS),
+                    (TOPIC_IR, IMAGE, IMAGE_QOS),
+                ):
+                    if kind in self.topics:
+                        self._declare(cam.name, kind, self.topic(cam.name, kind), ros_type, qos)
+            if TOPIC_TF_STATIC in self.topics:
+                self._declare("", TOPIC_TF_STATIC, "/tf_static", TF_MESSAGE, TF_STATIC_QOS)
+                self._publish_tf_static(time.time_ns())
+        except Exception:
+            self.close()
+            raise
+
+    # --- names -------------------------------------------------------------------------------
+
+    def topic(self, camera: str, kind: str) -> str:
+        """The ROS topic of one of a camera's kinds, e.g. /mock/cam0/depth/image_rect_raw."""
+        return f"{self.namespace}/{self._ros_cameras[camera]}/{kind}"
+
+    def depth_frame(self, camera: str) -> str:
+        return f"{self.rig}_{self._ros_cameras[camera]}_depth_optical_frame"
+
+    def ir_frame(self, camera: str) -> str:
+        return f"{self.rig}_{self._ros_cameras[camera]}_infra1_optical_frame"
+
+    @property
+    def rig_frame(self) -> str:
+        return f"{self.rig}_link"
+
+    def publisher_keys(self) -> dict[str, str]:
+        """ROS topic -> Zenoh key of every declared publisher."""
+        return {self._topic_name(c, k): t.key for (c, k), t in self._topics.items()}
+
+    def publisher_tokens(self) -> dict[str, str]:
+        """ROS topic -> liveliness token of every declared publisher."""
+        return {self._topic_name(c, k): t.token_key for (c, k), t in self._topics.items()}
+
+    def gid(self, topic: str) -> bytes:
+        """The GID of the publisher of a ROS topic (what its attachments carry)."""
+        for (c, k), t in self._topics.items():
+            if self._topic_name(c, k) == topic:
+                return t.gid
+        raise KeyError(topic)
+
+    def _topic_name(self, camera: str, kind: str) -> str:
+        return "/tf_static" if kind == TOPIC_TF_STATIC else self.topic(camera, kind)
+
+    def _declare(self, camera: str, kind: str, topic: str, ros_type: RosType, qos: Qos) -> None:
+        token = publisher_token(
+            self.domain_id,
+            self.zid,
+            self.node_id,
+            _next_entity_id(self.zid),
+            self.namespace,
+            NODE_NAME,
+            topic,
+            ros_type,
+            qos,
+        )
+        key = topic_keyexpr(self.domain_id, topic, ros_type)
+        self._topics[(camera, kind)] = _Topic(self.session, key, token, qos)
+
+    def _put(self, camera: str, kind: str, payload_of: Any) -> None:
+        topic = self._topics.get((camera, kind))
+        if topic is not None and not self._closed:
+            topic.put(payload_of())
+
+    def _known(self, camera: str) -> None:
+        if camera not in self._infos:
+            raise KeyError(f"camera {camera!r} is not one of {sorted(self._infos)}")
+
+    # --- publishing --------------------------------------------------------------------------
+
+    def publish_frame(self, frame: Frame, t_sync_ns: int) -> None:
+        """A raw frame: depth (16UC1), IR (mono8) and the depth's camera info, all stamped
+        with the aligned capture time."""
+        cam = frame.camera
+        self._known(cam)
+        depth_id, ir_id = self.depth_frame(cam), self.ir_frame(cam)
+        self._put(cam, TOPIC_DEPTH, lambda: image_cdr(t_sync_ns, depth_id, frame.depth, "16UC1"))
+        self._put(cam, TOPIC_IR, lambda: image_cdr(t_sync_ns, ir_id, frame.ir, "mono8"))
+        self._put(cam, TOPIC_INFO, lambda: self._camera_info(cam, frame.intrinsics, t_sync_ns))
+
+    def publish_denoised(
+        self, frame: Frame, depth_u16: npt.NDArray[np.uint16], t_sync_ns: int
+    ) -> None:
+        """The denoised copy of a raw frame, stamped like the raw one."""
+        self._known(frame.camera)
+        check_z16(depth_u16)
+        self._put(
+            frame.camera,
+            TOPIC_DENOISED,
+            lambda: image_cdr(t_sync_ns, self.depth_frame(frame.camera), depth_u16, "16UC1"),
+        )
+
+    def publish_info(self, info: CameraInfo, t_sync_ns: int) -> None:
+        """A camera's info on its own (on start or when it changed); a new pose in the rig
+        goes out on /tf_static too."""
+        self._known(info.name)
+        with self._lock:
+            old = self._infos[info.name]
+            self._infos[info.name] = info
+            moved = not np.array_equal(old.T_rig_camera, info.T_rig_camera)
+        self._put(
+            info.name, TOPIC_INFO, lambda: self._camera_info(info.name, info.intrinsics, t_sync_ns)
+        )
+        if moved:
+            self._publish_tf_static(time.time_ns())
+
+    def _camera_info(self, camera: str, intrinsics: Intrinsics, t_sync_ns: int) -> bytes:
+        # everything after the header is the same for every frame of one stream mode
+        frame_id = self.depth_frame(camera)
+        body = self._info_body.get((camera, intrinsics))
+        if body is None:
+            full = camera_info_cdr(0, frame_id, intrinsics)
+            body = full[len(self._header_bytes(0, frame_id)) :]
+            self._info_body[(camera, intrinsics)] = body
+        return self._header_bytes(t_sync_ns, frame_id) + body
+
+    @staticmethod
+    def _header_bytes(stamp_ns: int, frame_id: str) -> bytes:
+        cdr = _Cdr()
+        cdr.header(stamp_ns, frame_id)
+        return bytes(cdr.buf)
+
+    def transforms(self) -> list[Transform]:
+        """What /tf_static carries: each camera's depth optical frame in `<rig>_link` (its
+        T_rig_camera), and its IR optical frame on it (the depth is the left imager's)."""
+        out = []
+        with self._lock:
+            infos = list(self._infos.values())
+        for info in infos:
+            pose = np.asarray(info.T_rig_camera, dtype=np.float64)
+            t = pose[:3, 3]
+            out.append(
+                Transform(
+                    self.rig_frame,
+                    self.depth_frame(info.name),
+                    (float(t[0]), float(t[1]), float(t[2])),
+                    quaternion(pose[:3, :3]),
+                )
+            )
+            out.append(
+                Transform(
+                    self.depth_frame(info.name),
+                    self.ir_frame(info.name),
+                    (0.0, 0.0, 0.0),
+                    (0.0, 0.0, 0.0, 1.0),
+                )
+            )
+        return out
+
+    def _publish_tf_static(self, stamp_ns: int) -> None:
+        # one message with every transform, as tf2_ros's static broadcaster sends: the cache
+        # keeps only the latest
+        transforms = self.transforms()
+        self._put("", TOPIC_TF_STATIC, lambda: tf_message_cdr(stamp_ns, transforms))
+
+    def close(self) -> None:
+        """Withdraw the tokens (the graph forgets the node), then the publishers."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for topic in reversed(list(self._topics.values())):
+            topic.close()
+        self._topics.clear()
+        try:
+            self._node_token.undeclare()
+        except Exception:
+            log.debug("undeclare failed", exc_info=True)
