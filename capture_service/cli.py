@@ -91,6 +91,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="also record the synchronised sets into DIR (docs/recording-format.md)",
     )  # fmt: skip
     run.add_argument(
+        "--ros2", action="store_true",
+        help="also publish ROS 2 topics through rmw_zenoh's format (docs/ros2.md)",
+    )  # fmt: skip
+    run.add_argument(
+        "--metrics-port", type=int, metavar="PORT",
+        help="serve Prometheus metrics on http://127.0.0.1:PORT/metrics (metrics.bind for more)",
+    )  # fmt: skip
+    run.add_argument(
         "--rerun",
         metavar="MODE",
         help="live view in Rerun: spawn[=PORT], connect[=URL], serve[=PORT], save=PATH or none "
@@ -198,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--no-denoise", action="store_true", help="publish raw depth only")
     replay.add_argument("--record", type=Path, metavar="DIR", help="record the replayed sets")
     replay.add_argument("--rerun", metavar="MODE", help="live view in Rerun (as for run)")
+    replay.add_argument("--ros2", action="store_true", help="also publish ROS 2 topics (as for run)")  # fmt: skip
+    replay.add_argument("--metrics-port", type=int, metavar="PORT", help="Prometheus metrics (as for run)")  # fmt: skip
     _add_zenoh_flags(replay, "default tcp/127.0.0.1:7447")
     replay.set_defaults(handler=cmd_replay)
 
@@ -212,6 +222,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="the export's root (device_repository.json; the recording goes into OUT/<name>)",
     )  # fmt: skip
     export_ddd.set_defaults(handler=cmd_export_ddd)
+
+    router = sub.add_parser(
+        "router",
+        help="run the lab's Zenoh router (TLS, passwords, access control: docs/security.md)",
+    )
+    router.add_argument(
+        "--config", type=Path, metavar="FILE.json5",
+        help="its Zenoh config (deploy/zenoh/router.json5); without one a loopback-only router",
+    )  # fmt: skip
+    router.add_argument("--listen", action="append", metavar="EP", help="endpoint to listen on (repeatable; replaces the config's)")  # fmt: skip
+    router.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    router.set_defaults(handler=cmd_router)
 
     calibrate = sub.add_parser(
         "calibrate",
@@ -256,6 +278,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--providers", default="cpu", help="onnxruntime providers, e.g. tensorrt,cuda,cpu (cpu)"
     )
     denoise.add_argument("--threads", type=int, metavar="N", help="inference threads (all cores)")
+    denoise.add_argument(
+        "--nice", type=int, default=0, metavar="N",
+        help="lower the worker's CPU priority by N (a worker beside capture on one host)",
+    )  # fmt: skip
+    denoise.add_argument(
+        "--parent-pid", type=int, metavar="PID",
+        help="stop when process PID is gone (the service that started this worker)",
+    )  # fmt: skip
     denoise.add_argument("--rig", default="*", help="rig name (all rigs)")
     denoise.add_argument("--prefix", default="capture")
     denoise.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -452,6 +482,12 @@ def _apply_run_flags(config: Any, args: argparse.Namespace) -> None:
         config.denoiser.enabled = False
     if args.record is not None:
         config.recorder.enabled, config.recorder.directory = True, args.record
+    if getattr(args, "ros2", False):
+        config.ros2.enabled = True
+    if getattr(args, "metrics_port", None) is not None:
+        if not 0 <= args.metrics_port <= 65535:
+            raise UserError(f"--metrics-port {args.metrics_port}: give a port from 0 to 65535")
+        config.metrics.port = args.metrics_port
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -703,6 +739,19 @@ def cmd_export_ddd(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    from capture_service.router import run_router
+
+    stop = threading.Event()
+    _install_stop_handlers(stop.set)
+    if args.duration is not None:
+        timer = threading.Timer(args.duration, stop.set)
+        timer.daemon = True
+        timer.start()
+    run_router(args.config, args.listen, stop)
+    return 0
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from capture_service.calibration import (
         builtin_calibration_text,
@@ -807,6 +856,8 @@ def cmd_denoise(args: argparse.Namespace) -> int:
     from capture_service.denoise.worker import DenoiseWorker
     from capture_service.transport.session import build_config, client_settings
 
+    if args.nice > 0:
+        os.nice(args.nice)
     denoiser = Denoiser(
         args.model,
         engine=args.engine,
@@ -817,9 +868,12 @@ def cmd_denoise(args: argparse.Namespace) -> int:
     # client mode: the service's session routes what a client publishes to everyone connected
     # to it; a peer that does not listen would reach nobody but its own direct connections
     settings = client_settings(connect=args.connect, listen=args.listen, mode="client")
-    conf = build_config(settings, config_file=args.zenoh_config)
+    # endpoints given on the command line apply over a Zenoh config file too
+    conf = build_config(settings, connect=args.connect, listen=args.listen, config_file=args.zenoh_config)  # fmt: skip
     stopped = threading.Event()
     _install_stop_handlers(stopped.set)
+    if args.parent_pid is not None:
+        _stop_with_parent(args.parent_pid, stopped)
     deadline = None if args.duration is None else time.monotonic() + args.duration
     session = _open_when_reachable(conf, settings.connect, stopped, deadline)
     if session is None:
@@ -832,6 +886,18 @@ def cmd_denoise(args: argparse.Namespace) -> int:
         worker.close()
         session.close()
     return 0
+
+
+def _stop_with_parent(pid: int, stopped: threading.Event) -> None:
+    """A worker the service supervises must not outlive it (even a `kill -9` of it)."""
+
+    def watch() -> None:
+        while not stopped.wait(1.0):
+            if os.getppid() != pid:
+                log.info("the service (pid %d) is gone; stopping", pid)
+                stopped.set()
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _open_when_reachable(

@@ -18,7 +18,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -209,6 +209,38 @@ class CaptureClient:
 
     def status(self, rig: str = "*", timeout: float = 2.0) -> list[dict[str, Any]]:
         return self.query(f"{self.prefix}/{rig}/@control/status", timeout)
+
+    def alive(self, key: str, timeout: float = 2.0) -> list[str]:
+        """The liveliness tokens matching `key` that exist now."""
+        return sorted(
+            str(reply.ok.key_expr)
+            for reply in self.session.liveliness().get(key, timeout=timeout)
+            if reply.ok is not None
+        )
+
+    def cameras_alive(self, rig: str = "*", timeout: float = 2.0) -> list[tuple[str, str]]:
+        """(rig, camera) of every camera streaming now, from their liveliness tokens."""
+        out = []
+        for key in self.alive(f"{self.prefix}/{rig}/*/@alive", timeout):
+            parts = key.split("/")
+            out.append((parts[-3], parts[-2]))
+        return out
+
+    def denoise_workers(self, timeout: float = 2.0) -> list[str]:
+        """The Zenoh ids of the stand-alone denoise workers running now."""
+        return [key.rsplit("/", 1)[-1] for key in self.alive(f"{self.prefix}/@denoise/*", timeout)]
+
+    def watch_alive(self, key: str, callback: Callable[[str, bool], None]) -> Any:
+        """Call `callback(token_key, alive)` whenever a token matching `key` appears (True)
+        or vanishes (False), starting with those that exist now. The returned subscriber
+        stops it with `.undeclare()` (the session's close stops it too). Cameras:
+        `<prefix>/<rig>/*/@alive`; rigs: `<prefix>/*/@alive`; denoise workers:
+        `<prefix>/@denoise/*`. The callback runs on a Zenoh thread: keep it short."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        return self.session.liveliness().declare_subscriber(key, on_sample, history=True)
 
     def start_recording(
         self,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -34,6 +34,13 @@ class ZenohConfig(_Model):
     connect: list[str] = Field(default_factory=list, description="Endpoints to connect to.")
     multicast_scouting: bool = Field(False, description="Discover peers by UDP multicast.")
     shared_memory: bool = Field(True, description="Zero-copy transport between local sessions.")
+    shm_pool_mb: int = Field(
+        64,
+        ge=4,
+        le=4096,
+        description="Shared-memory pool for frames to local subscribers; when readers hold "
+        "it all, frames go as copies (never waiting).",
+    )
     config_file: Path | None = Field(
         None, description="A Zenoh JSON5 config used as is instead of the settings above."
     )
@@ -213,9 +220,20 @@ class DenoiserConfig(_Model):
         None, ge=1, description="Inference threads per worker (1 when not given)."
     )
     workers: int = Field(1, ge=1, le=16, description="Parallel denoise workers.")
+    isolation: Literal["thread", "process"] = Field(
+        "thread",
+        description="process: the network runs in a stand-alone worker the service starts and "
+        "restarts (counted in the status), so a crash of the inference engine never stops "
+        "capture; thread: in the service (the viewer then shows denoised depth too).",
+    )
 
     @model_validator(mode="after")
     def _needs_model(self) -> DenoiserConfig:
+        if self.isolation == "process" and self.enabled and self.kind != "onnx":
+            raise ValueError(
+                f"denoiser.isolation process runs the network; kind {self.kind} is a filter "
+                "that runs in the service: use isolation thread"
+            )
         if self.precision == "bf16" and self.engine != "openvino":
             raise ValueError(
                 "denoiser.precision bf16 needs denoiser.engine openvino (onnxruntime has no "
@@ -268,6 +286,35 @@ class ReplayConfig(_Model):
     loop: bool = Field(False, description="Start again at the end (ids and times go on rising).")
 
 
+Ros2Topic = Literal[
+    "depth/image_rect_raw", "depth/denoised", "depth/camera_info", "infra1/image_rect_raw",
+    "tf_static",
+]  # fmt: skip
+
+
+class Ros2Config(_Model):
+    """ROS 2 topics over rmw_zenoh beside the native ones (`run --ros2`; docs/ros2.md)."""
+
+    enabled: bool = Field(False, description="Publish the ROS 2 topics.")
+    domain_id: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID of the topics.")
+    topics: list[Ros2Topic] = Field(
+        default_factory=lambda: list(get_args(Ros2Topic)),
+        description="Which topics: each camera's raw and denoised depth, camera info and IR, "
+        "and the rig's /tf_static.",
+    )  # fmt: skip
+
+
+class MetricsConfig(_Model):
+    """Prometheus metrics (`run --metrics-port N`): the status figures over HTTP."""
+
+    port: int | None = Field(None, ge=0, le=65535, description="HTTP port; off when unset (0: any free one).")  # fmt: skip
+    bind: str = Field(
+        "127.0.0.1",
+        description="Address the metrics server binds to. Loopback by default: the figures "
+        "say what the lab records and when.",
+    )
+
+
 class ViewerConfig(_Model):
     """Live inspection in Rerun (`run --rerun MODE` overrides mode and target)."""
 
@@ -317,6 +364,8 @@ class ServiceConfig(_Model):
     denoiser: DenoiserConfig = Field(default_factory=DenoiserConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
     replay: ReplayConfig = Field(default_factory=ReplayConfig)
+    metrics: MetricsConfig = Field(default_factory=MetricsConfig)
+    ros2: Ros2Config = Field(default_factory=Ros2Config)
     viewer: ViewerConfig = Field(default_factory=ViewerConfig)
     stats_interval_s: float = Field(5.0, gt=0, description="Period of the stats log line.")
     status_interval_s: float = Field(1.0, gt=0, description="Period of the status topic.")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -10,10 +11,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from capture_service import __version__
 from capture_service.config import ServiceConfig, dump_config
 from capture_service.denoise.factory import build_denoiser
 from capture_service.denoise.stage import DenoiseStage
+from capture_service.errors import ConfigError
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.queues import DropOldest
 from capture_service.recording.recorder import Recorder
@@ -21,6 +25,7 @@ from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
 from capture_service.stats import percentile
 from capture_service.sync import SyncAssembler, SyncMonitor
+from capture_service.systemd import Notifier
 from capture_service.transport.keys import Keys
 from capture_service.transport.publisher import RigPublisher
 from capture_service.transport.session import build_config, exposure_warnings, open_session
@@ -35,6 +40,7 @@ class _CameraMetrics:
     last_published: int = 0  # at the previous rate sample
     fps: float = 0.0
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
+    rejected: int = 0  # frames a source handed over in a shape the camera does not have
 
 
 @dataclass
@@ -74,6 +80,7 @@ class CaptureService:
         self._set_rate = 0.0
         self._skew_ms: deque[float] = deque(maxlen=300)
         self._metrics = {c.name: _CameraMetrics() for c in config.cameras}
+        self._camera_configs = {c.name: c for c in config.cameras}
         self._started_ns = 0
         self._threads: list[threading.Thread] = []
         self.readers: list[CameraReader] = []
@@ -86,6 +93,12 @@ class CaptureService:
         self._recorder_lock = threading.Lock()  # remote start/stop against each other and close
         self._recording_until: float | None = None  # monotonic end of a timed remote recording
         self._infos: list[CameraInfo] = []
+        self.metrics: Any = None  # a metrics.MetricsServer with metrics.port set
+        # a denoise.supervisor.WorkerSupervisor with denoiser.isolation process
+        self.denoise_supervisor: Any = None
+        self.ros2: Any = None  # transport.ros2.Ros2Publisher with ros2.enabled
+        self._ros2_errors = 0
+        self.systemd = Notifier()
         self.viewer: Any = None  # a viewer.rerun_log.RigLogger while logging to Rerun
         self.viewer_status: dict[str, Any] | None = None
         self.assembler = SyncAssembler(
@@ -108,7 +121,10 @@ class CaptureService:
     def start(self) -> None:
         sources = create_sources(self.config, self._devices)
         cam = self.config.cameras[0]
-        denoiser = build_denoiser(self.config.denoiser, (cam.height, cam.width))
+        dcfg = self.config.denoiser
+        isolated = dcfg.enabled and dcfg.isolation == "process"
+        worker_endpoint = self._worker_endpoint() if isolated else None
+        denoiser = None if isolated else build_denoiser(dcfg, (cam.height, cam.width))
         if self.rerun_spec.mode != "none":
             self._start_viewer(sources, denoised=denoiser is not None)
         for warning in exposure_warnings(self._zenoh_conf):
@@ -130,11 +146,31 @@ class CaptureService:
                 status_provider=self.status,
                 config_provider=lambda: dump_config(self.config),
                 record_control=(self.remote_start, self.remote_stop),
+                shm_pool_bytes=self._shm_pool_bytes(),
             )
         except BaseException:
             self.session.close()
             self._close_viewer()
             raise
+        if self.config.ros2.enabled:
+            from capture_service.transport.ros2 import Ros2Publisher
+
+            r = self.config.ros2
+            try:
+                self.ros2 = Ros2Publisher(
+                    self.session, self.config.rig, infos, domain_id=r.domain_id,
+                    denoised=denoiser is not None or isolated, topics=set(r.topics),
+                )  # fmt: skip
+            except ValueError as exc:  # camera names that collide as ROS names
+                self.publisher.close()
+                self.session.close()
+                self._close_viewer()
+                raise ConfigError(f"ros2: {exc}") from None
+        if worker_endpoint is not None:
+            from capture_service.denoise.supervisor import WorkerSupervisor, worker_command
+
+            argv = worker_command(dcfg, worker_endpoint, self.keys.prefix, self.keys.rig)
+            self.denoise_supervisor = WorkerSupervisor(argv)
         if denoiser is not None:
             self.denoise = DenoiseStage(
                 denoiser, self._publish_denoised, workers=self.config.denoiser.workers
@@ -147,6 +183,16 @@ class CaptureService:
                 folder = self.config.recorder.directory
                 self._recorder_error = f"cannot record to {folder}: {exc.strerror or exc}"
                 log.error("recording stopped: %s; publishing goes on", self._recorder_error)
+        if self.config.metrics.port is not None:
+            from capture_service.metrics import MetricsServer
+
+            try:
+                self.metrics = MetricsServer(self.status, self.config.metrics.port, self.config.metrics.bind)  # fmt: skip
+            except BaseException:
+                self.publisher.close()
+                self.session.close()
+                self._close_viewer()
+                raise
         self._started_ns = time.monotonic_ns()
         self.readers = [CameraReader(s, self._on_frame, self._on_state) for s in sources]
         dispatcher = threading.Thread(target=self._dispatch, name="dispatch", daemon=True)
@@ -155,6 +201,7 @@ class CaptureService:
         for reader in self.readers:
             reader.start()
         endpoints = self._zenoh_conf.get_json("listen/endpoints")
+        self.systemd.notify("READY=1", f"STATUS=publishing {len(self.readers)} cameras of rig {self.config.rig}")  # fmt: skip
         log.info(
             "capture-service %s: rig %s, %d cameras, publishing under %s/%s/ (listening on %s)",
             __version__,
@@ -203,6 +250,7 @@ class CaptureService:
     def close(self) -> None:
         """Stop readers, publish what is pending, join every thread, close the session."""
         self._stop.set()
+        self.systemd.notify("STOPPING=1")
         for reader in self.readers:
             reader.request_stop()
         for reader in self.readers:
@@ -215,6 +263,8 @@ class CaptureService:
             thread.join(10.0)
         if self.denoise is not None:
             self.denoise.close()
+        if self.denoise_supervisor is not None:
+            self.denoise_supervisor.close()
         with self._recorder_lock:
             if self.recorder is not None:
                 self.recorder.close()
@@ -222,11 +272,18 @@ class CaptureService:
         self._close_viewer()
         # the logger's final counters (after its queue was drained), for callers and benchmarks
         self.viewer_status = viewer.status() if viewer is not None else None
+        if self.metrics is not None:
+            self.metrics.close()
+            self.metrics = None
+        if self.ros2 is not None:
+            self.ros2.close()
+            self.ros2 = None
         if self.publisher is not None:
             self.publisher.close()
             self.publisher = None
         if self.session is not None and not self.session.is_closed():
             self.session.close()
+        self.systemd.close()
         if not self._started_ns:
             return  # start() failed before anything ran: nothing to report
         log.info(
@@ -301,6 +358,48 @@ class CaptureService:
             self._recording_until = None
             return recorder.status()
 
+    def _shm_pool_bytes(self) -> int | None:
+        """The publishers' shared-memory pool: none when the effective Zenoh config turns
+        shared memory off (a config file may)."""
+        enabled = json.loads(
+            self._zenoh_conf.get_json("transport/shared_memory/enabled") or "false"
+        )
+        return self.config.zenoh.shm_pool_mb << 20 if enabled else None
+
+    def _denoiser_status(self) -> dict[str, Any]:
+        if self.denoise is not None:
+            return self.denoise.status()
+        if self.denoise_supervisor is not None:
+            return {"enabled": True, "isolation": "process", "worker": self.denoise_supervisor.status()}  # fmt: skip
+        return {"enabled": False}
+
+    def _worker_endpoint(self) -> str:
+        """Where an isolated denoise worker connects: the service's first listen endpoint
+        (on this host, so through loopback), else the router the service connects to."""
+        from capture_service.errors import ConfigError
+
+        def endpoints(key: str) -> list[str]:
+            value = json.loads(self._zenoh_conf.get_json(key) or "null")
+            if isinstance(value, dict):  # per-mode endpoints
+                value = value.get(self.config.zenoh.mode) or []
+            return [str(v) for v in value or []]
+
+        for ep in endpoints("listen/endpoints"):
+            proto, _, rest = ep.partition("/")
+            host, _, port = rest.rpartition(":")
+            if proto in ("tcp", "udp", "tls", "quic") and port not in ("", "0"):
+                if host in ("0.0.0.0", "[::]", ""):
+                    host = "127.0.0.1"
+                return f"{proto}/{host}:{port}"
+        connect = endpoints("connect/endpoints")
+        if connect:
+            return connect[0]
+        raise ConfigError(
+            "denoiser.isolation process: the worker connects to the service's endpoint, and "
+            "the service listens on none with a fixed port; set zenoh.listen (or connect to a "
+            "router)"
+        )
+
     def _end_timed_recording(self) -> None:
         from capture_service.recording.control import ControlError
 
@@ -369,9 +468,37 @@ class CaptureService:
             self._wake.notify()
 
     def _on_frame(self, frame: Frame) -> None:
-        # reader threads: both are short and never block
+        # reader threads: all of it is short and never blocks
+        problem = self._frame_problem(frame)
+        if problem is not None:
+            m = self._metrics[frame.camera]
+            m.rejected += 1
+            if m.rejected == 1 or m.rejected % 1000 == 0:
+                log.error("%s: frame %d rejected (%d so far): %s", frame.camera, frame.frame_number, m.rejected, problem)  # fmt: skip
+            return
         self.sync_monitor.observe(frame)
         self.assembler.push(frame)
+
+    def _frame_problem(self, frame: Frame) -> str | None:
+        """What is wrong with a frame's images for its camera (a source's bug or a damaged
+        recording), or None: such a frame would break every consumer of the set."""
+        cam = self._camera_configs.get(frame.camera)
+        if cam is None:
+            return f"from a camera the config does not name ({frame.camera!r})"
+        want = (cam.height, cam.width)
+        for name, img, dtype in (("depth", frame.depth, np.uint16), ("ir", frame.ir, np.uint8)):
+            if not isinstance(img, np.ndarray) or img.dtype != dtype or img.shape != want:
+                got = (
+                    f"{img.dtype} {img.shape}"
+                    if isinstance(img, np.ndarray)
+                    else type(img).__name__
+                )
+                return f"{name} is {got}, the camera's mode is {np.dtype(dtype)} {want}"
+        if frame.truth is not None and (
+            frame.truth.dtype != np.uint16 or frame.truth.shape != want
+        ):
+            return f"truth is {frame.truth.dtype} {frame.truth.shape}, the camera's mode is uint16 {want}"
+        return None
 
     def _check_sync(self) -> None:
         self._sync_report = self.sync_monitor.report()
@@ -398,6 +525,9 @@ class CaptureService:
         next_status = time.monotonic() + self.config.status_interval_s
         next_stats = time.monotonic() + self.config.stats_interval_s
         last_rate = time.monotonic()
+        # systemd's watchdog is fed from here: a dispatcher that hangs stops feeding it
+        watchdog_s = self.systemd.watchdog_s
+        next_watchdog = time.monotonic()
         while True:
             with self._wake:
                 if not self._queue:
@@ -429,9 +559,14 @@ class CaptureService:
                 self._recording_until = None
                 # closing waits for the disk: never in the dispatcher
                 threading.Thread(target=self._end_timed_recording, name="record-stop", daemon=True).start()  # fmt: skip
+            if watchdog_s is not None and now >= next_watchdog:
+                next_watchdog = now + watchdog_s / 3
+                self.systemd.notify("WATCHDOG=1")
             if now >= next_stats:
                 next_stats = now + self.config.stats_interval_s
-                log.info("%s", self.stats_line())
+                line = self.stats_line()
+                log.info("%s", line)
+                self.systemd.notify(f"STATUS={line}")
 
     def _publish(self, item: FrameSet | _Late) -> None:
         pub = self.publisher
@@ -446,6 +581,9 @@ class CaptureService:
             m = self._metrics[frame.camera]
             m.published += 1
             m.latency_ms.append((t_pub - frame.t_host_ns) / 1e6)
+        if self.ros2 is not None:  # after the native topics: never delays them
+            for frame in frames:
+                self._to_ros2(self.ros2.publish_frame, frame, t_sync)
         if isinstance(item, FrameSet):
             pub.publish_frameset(item)
             self._sets_published += 1
@@ -465,9 +603,20 @@ class CaptureService:
         pub, stage = self.publisher, self.denoise
         if pub is not None and stage is not None:
             pub.publish_denoised(frame, depth, set_id, t_sync_ns, stage.denoiser.model_id, t_ms)
+        if self.ros2 is not None:
+            self._to_ros2(self.ros2.publish_denoised, frame, depth, t_sync_ns)
         viewer = self.viewer
         if viewer is not None:
             viewer.submit_denoised(frame, depth, set_id, t_sync_ns, t_ms)
+
+    def _to_ros2(self, publish: Any, *args: Any) -> None:
+        """A ROS 2 message that fails is counted and logged once; the native topics go on."""
+        try:
+            publish(*args)
+        except Exception:
+            self._ros2_errors += 1
+            if self._ros2_errors == 1:
+                log.exception("ros2: publishing failed (logged once; counted in the status)")
 
     def _update_rates(self, dt: float) -> None:
         for m in self._metrics.values():
@@ -495,6 +644,7 @@ class CaptureService:
                 "missing_from_sets": s.missing,
                 "restarts": s.restarts,
                 "reconnects": reader.reconnects,
+                "rejected": m.rejected,
                 "latency_ms": {
                     "p50": percentile(m.latency_ms, 50),
                     "p99": percentile(m.latency_ms, 99),
@@ -517,7 +667,8 @@ class CaptureService:
                 "skew_ms_max": max(self._skew_ms) if self._skew_ms else None,
             },
             "sync": self._sync_report,
-            "denoiser": self.denoise.status() if self.denoise else {"enabled": False},
+            "denoiser": self._denoiser_status(),
+            "ros2": {"enabled": self.ros2 is not None, "errors": self._ros2_errors},
             "recorder": self._recorder_status(),
             "viewer": viewer.status() if (viewer := self.viewer) is not None else {"mode": "none"},
         }

@@ -85,6 +85,10 @@ def test_the_workers_output_reaches_subscribers_of_the_service_endpoint(service_
             sub.undeclare()
         finally:
             peer.close()
+        # the worker's liveliness token: there while it runs, gone when it stops
+        assert len(client.denoise_workers()) == 1
+        worker.stop()
+        assert wait_until(lambda: not client.denoise_workers(timeout=0.5), 10)
     worker.stop()
     service.stop()
     # both ends local: Zenoh hands the frames over in shared memory, the worker's too (it

@@ -134,9 +134,17 @@ class OpenVinoEngine:
         self._ov = _import_openvino()
         self.core = self._ov.Core()
         try:
-            self.model = self.core.read_model(str(path))
+            # the ONNX front end alone: read_model would try every framework's parser on a
+            # damaged file (each logging its own complaint) before giving up
+            from openvino.frontend import FrontEndManager
+
+            onnx = FrontEndManager().load_by_framework("onnx")
+            self.model = onnx.convert(onnx.load(str(path)))
         except Exception as exc:  # OpenVINO raises RuntimeError subclasses of its own
-            raise ModelError(f"{path}: OpenVINO cannot read the model ({exc})") from None
+            # its messages span lines and name its own sources: keep the last real line
+            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip() and not ln.startswith(("Check ", "Exception from"))]  # fmt: skip
+            detail = lines[-1] if lines else type(exc).__name__
+            raise ModelError(f"{path}: not a readable ONNX model ({detail}); export it again with `capture-service export`") from None  # fmt: skip
         self.input_names = {i.get_any_name() for i in self.model.inputs}
         self.config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": streams}
         if threads:

@@ -17,6 +17,8 @@ import zenoh
 
 from capture_service.denoise.runtime import Denoiser
 from capture_service.queues import NewestWins
+from capture_service.transport.keys import denoiser_alive
+from capture_service.transport.shm import ShmPayloads
 from capture_service.transport.wire import (
     Rejections,
     WireFormatError,
@@ -29,8 +31,9 @@ log = logging.getLogger(__name__)
 
 
 class DenoiseWorker:
-    def __init__(self, session: zenoh.Session, denoiser: Denoiser, prefix: str = "capture", rig: str = "*") -> None:  # fmt: skip
+    def __init__(self, session: zenoh.Session, denoiser: Denoiser, prefix: str = "capture", rig: str = "*", shm_pool_bytes: int | None = 16 << 20) -> None:  # fmt: skip
         self.session = session
+        self.shm = ShmPayloads(shm_pool_bytes)
         self.denoiser = denoiser
         self.prefix = prefix
         self._cond = threading.Condition()
@@ -42,6 +45,9 @@ class DenoiseWorker:
         self.skipped = 0
         self.rejections = Rejections(log, "the denoise worker")
         self._sub = session.declare_subscriber(f"{prefix}/{rig}/*/depth/raw", self._on_sample)
+        # consumers (and the service's status) can tell that a worker is there
+        self.worker_id = str(session.zid())
+        self._token = session.liveliness().declare_token(denoiser_alive(prefix, self.worker_id))
         self._thread = threading.Thread(target=self._run, name="denoise-worker", daemon=True)
         self._thread.start()
 
@@ -92,7 +98,7 @@ class DenoiseWorker:
             t_pub_ns=time.time_ns(),
         )
         payload, attachment = encode_image(denoised, out_meta)
-        pub.put(payload, attachment=attachment)
+        pub.put(self.shm.wrap(payload), attachment=attachment)
         self.done += 1
 
     def stats(self) -> dict[str, Any]:
@@ -109,6 +115,7 @@ class DenoiseWorker:
             self._cond.notify_all()
         self._thread.join(10)
         self._sub.undeclare()
+        self._token.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
         log.info("denoise worker stopped: %s", json.dumps(self.stats()))

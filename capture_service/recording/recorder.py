@@ -62,6 +62,7 @@ class Recorder:
         self.partial_skipped = 0
         self.refused = 0
         self.bytes = 0
+        self.free_bytes: int | None = None  # at the last free-space check
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
         log.info("recording to %s (segment %d)", folder, self._writer.segment)
@@ -102,6 +103,7 @@ class Recorder:
             if now >= next_space_check:
                 next_space_check = now + FREE_SPACE_CHECK_S
                 free = shutil.disk_usage(self.folder).free
+                self.free_bytes = free
                 if free < self.min_free_bytes:
                     self._stop("stopped", f"{self.folder}: only {free / 1e9:.2f} GB free (the guard is {self.min_free_bytes / 1e9:g} GB); free space or set recorder.min_free_gb")  # fmt: skip
                     continue
@@ -156,5 +158,6 @@ class Recorder:
                 "partial_skipped": self.partial_skipped,
                 "refused": self.refused,
                 "bytes": self.bytes,
+                "free_bytes": self.free_bytes,
                 "error": self.error,
             }

@@ -37,3 +37,12 @@ class Keys:
     def alive(self) -> str:
         """Liveliness token of a running service."""
         return f"{self.prefix}/{self.rig}/@alive"
+
+    def camera_alive(self, camera: str) -> str:
+        """Liveliness token of a camera while it streams."""
+        return f"{self.prefix}/{self.rig}/{camera}/@alive"
+
+
+def denoiser_alive(prefix: str, worker: str) -> str:
+    """Liveliness token of a stand-alone denoise worker (`worker`: its Zenoh session id)."""
+    return f"{prefix}/@denoise/{worker}"

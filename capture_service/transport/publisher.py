@@ -13,6 +13,7 @@ import zenoh
 
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.transport.keys import Keys
+from capture_service.transport.shm import ShmPayloads
 from capture_service.transport.wire import encode_image
 
 log = logging.getLogger(__name__)
@@ -38,8 +39,10 @@ class RigPublisher:
         status_provider: Callable[[], dict[str, Any]] | None = None,
         config_provider: Callable[[], dict[str, Any]] | None = None,
         record_control: tuple[RequestHandler, RequestHandler] | None = None,
+        shm_pool_bytes: int | None = None,
     ) -> None:
         self.session = session
+        self.shm = ShmPayloads(shm_pool_bytes)
         self.keys = keys
         self.truth = truth
         cc = (
@@ -54,6 +57,8 @@ class RigPublisher:
         self._truth: dict[str, zenoh.Publisher] = {}
         self._denoised: dict[str, zenoh.Publisher] = {}
         self._info: dict[str, zenoh.Publisher] = {}
+        self._camera_tokens: dict[str, Any] = {}  # a camera's liveliness token while it streams
+        self._tokens_lock = threading.Lock()
         self._declared: list[Any] = []
         for cam in cameras:
             self._depth[cam.name] = self._publisher(keys.depth(cam.name, "raw"), cc)
@@ -62,27 +67,35 @@ class RigPublisher:
                 self._truth[cam.name] = self._publisher(keys.depth(cam.name, "truth"), cc)
             if denoised:
                 self._denoised[cam.name] = self._publisher(keys.depth(cam.name, "denoised"), cc)
-            self._info[cam.name] = self._publisher(
-                keys.info(cam.name), zenoh.CongestionControl.BLOCK
-            )
+            # never BLOCK here: a put that blocks waits for the slowest subscriber's link, and
+            # one subscriber that stops reading would stop the dispatcher, so every stream.
+            # Info is also a queryable, status repeats every second: dropping them on a
+            # congested link loses nothing for good.
+            self._info[cam.name] = self._publisher(keys.info(cam.name), zenoh.CongestionControl.DROP)  # fmt: skip
             self._declared.append(
                 session.declare_queryable(keys.info(cam.name), self._answer_info(cam.name))
             )
         self._frameset = self._publisher(keys.frameset, cc)
-        self._status = self._publisher(keys.status, zenoh.CongestionControl.BLOCK)
+        self._status = self._publisher(keys.status, zenoh.CongestionControl.DROP)
         if status_provider is not None:
             self._declared.append(
-                session.declare_queryable(keys.control("status"), self._answer(status_provider))
+                session.declare_queryable(
+                    keys.control("status"), self._answer(keys.control("status"), status_provider)
+                )
             )
         if config_provider is not None:
             self._declared.append(
-                session.declare_queryable(keys.control("config"), self._answer(config_provider))
+                session.declare_queryable(
+                    keys.control("config"), self._answer(keys.control("config"), config_provider)
+                )
             )
         if record_control is not None:
             start, stop = record_control
             for name, handler in (("record/start", start), ("record/stop", stop)):
                 self._declared.append(
-                    session.declare_queryable(keys.control(name), self._answer_request(handler))
+                    session.declare_queryable(
+                        keys.control(name), self._answer_request(keys.control(name), handler)
+                    )
                 )
         self._declared.append(session.liveliness().declare_token(keys.alive))
 
@@ -97,18 +110,21 @@ class RigPublisher:
 
         return reply
 
+    # Replies go out under the queryable's own key, never the query's: a query for
+    # capture/*/@control/status must be answered as capture/<rig>/..., which is what an
+    # access-control list lets this rig's host reply on.
     @staticmethod
-    def _answer(provider: Callable[[], dict[str, Any]]) -> Callable[[zenoh.Query], None]:
+    def _answer(key: str, provider: Callable[[], dict[str, Any]]) -> Callable[[zenoh.Query], None]:
         def reply(query: zenoh.Query) -> None:
             try:
-                query.reply(query.key_expr, _json(provider()))
+                query.reply(key, _json(provider()))
             except Exception:  # a failing answer must not take a Zenoh thread down
                 log.exception("answering %s failed", query.key_expr)
 
         return reply
 
     @staticmethod
-    def _answer_request(handler: RequestHandler) -> Callable[[zenoh.Query], None]:
+    def _answer_request(key: str, handler: RequestHandler) -> Callable[[zenoh.Query], None]:
         """A request's handler runs on its own thread (stopping a recording waits for the
         disk), one at a time; every request gets a JSON reply."""
         lock = threading.Lock()
@@ -121,7 +137,7 @@ class RigPublisher:
                     log.exception("answering %s failed", query.key_expr)
                     answer = {"ok": False, "error": f"internal error: {exc}"}
             try:
-                query.reply(query.key_expr, _json(answer))
+                query.reply(key, _json(answer))
             except Exception:
                 log.debug("the caller of %s is gone", query.key_expr, exc_info=True)
             finally:
@@ -140,6 +156,16 @@ class RigPublisher:
     def publish_info(self, info: CameraInfo, connected: bool) -> None:
         self._infos[info.name] = info.to_json(connected=connected)
         self._info[info.name].put(_json(self._infos[info.name]))
+        # the token follows the camera, so a consumer sees it vanish at once (the info
+        # message may be lost or late; a token is withdrawn by the router if we die)
+        with self._tokens_lock:
+            token = self._camera_tokens.get(info.name)
+            if connected and token is None:
+                key = self.keys.camera_alive(info.name)
+                self._camera_tokens[info.name] = self.session.liveliness().declare_token(key)
+            elif not connected and token is not None:
+                del self._camera_tokens[info.name]
+                token.undeclare()
 
     def _frame_meta(self, frame: Frame, set_id: int, t_sync_ns: int) -> dict[str, Any]:
         """The attachment keys every copy of a frame shares (raw, IR, truth, denoised)."""
@@ -162,11 +188,11 @@ class RigPublisher:
             base, stream="depth", stage="raw", depth_scale=frame.depth_scale, t_pub_ns=t_pub
         )
         payload, attachment = encode_image(frame.depth, depth_meta)
-        self._depth[frame.camera].put(payload, attachment=attachment)
+        self._depth[frame.camera].put(self.shm.wrap(payload), attachment=attachment)
         payload, attachment = encode_image(
             frame.ir, dict(base, stream="ir", stage="raw", t_pub_ns=time.time_ns())
         )
-        self._ir[frame.camera].put(payload, attachment=attachment)
+        self._ir[frame.camera].put(self.shm.wrap(payload), attachment=attachment)
         if self.truth and frame.truth is not None:
             meta = dict(
                 base,
@@ -176,7 +202,7 @@ class RigPublisher:
                 t_pub_ns=time.time_ns(),
             )
             payload, attachment = encode_image(frame.truth, meta)
-            self._truth[frame.camera].put(payload, attachment=attachment)
+            self._truth[frame.camera].put(self.shm.wrap(payload), attachment=attachment)
         return t_pub
 
     def publish_denoised(
@@ -193,7 +219,7 @@ class RigPublisher:
             t_pub_ns=time.time_ns(),
         )
         payload, attachment = encode_image(depth, meta)
-        self._denoised[frame.camera].put(payload, attachment=attachment)
+        self._denoised[frame.camera].put(self.shm.wrap(payload), attachment=attachment)
 
     def publish_frameset(self, fs: FrameSet) -> None:
         self._frameset.put(
@@ -222,6 +248,13 @@ class RigPublisher:
         self._status.put(_json(status))
 
     def close(self) -> None:
+        with self._tokens_lock:
+            tokens, self._camera_tokens = list(self._camera_tokens.values()), {}
+        for token in tokens:
+            try:
+                token.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()

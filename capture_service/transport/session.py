@@ -53,6 +53,9 @@ def build_config(
         _insert(conf, "scouting/multicast/enabled", settings.multicast_scouting)
         _insert(conf, "scouting/gossip/enabled", settings.multicast_scouting)
         _insert(conf, "transport/shared_memory/enabled", settings.shared_memory)
+        # the publishers put frames in shared memory themselves (transport/shm.py): Zenoh's
+        # own copying into its pool waits when a reader holds the pool, which stalls capture
+        _insert(conf, "transport/shared_memory/transport_optimization/enabled", False)
         _insert(conf, "listen/endpoints", list(settings.listen))
         _insert(conf, "connect/endpoints", list(settings.connect))
     if listen is not None:

@@ -1,0 +1,186 @@
+"""Prometheus metrics of a running service: the status topic's figures, in the text format a
+lab's monitoring scrapes (`--metrics-port`, `metrics:` config).
+
+A collector reads the service's status at each scrape, so nothing is counted twice and no
+metric can drift from what the status topic says. The HTTP server is prometheus-client's own,
+bound to loopback unless configured otherwise: the figures say what a lab records and when.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from prometheus_client import CollectorRegistry, start_http_server
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
+
+from capture_service.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+PREFIX = "capture"
+_RECORDER_STATES = ("off", "recording", "stopped", "failed", "finished")
+
+
+def _ms(value: Any) -> float | None:
+    return None if value is None else float(value) / 1000.0
+
+
+class StatusCollector(Collector):
+    """Turns one status dict (the contract's status JSON) into metric families."""
+
+    def __init__(self, status: Callable[[], dict[str, Any]]) -> None:
+        self._status = status
+
+    def collect(self) -> Iterator[Metric]:
+        try:
+            status = self._status()
+        except Exception:  # a scrape must never take the service down
+            log.exception("metrics: reading the status failed")
+            return
+        rig = str(status.get("rig", ""))
+        yield from self._service(status, rig)
+        yield from self._cameras(status.get("cameras", {}), rig)
+        yield from self._sets(status.get("sets", {}), rig)
+        yield from self._denoiser(status.get("denoiser", {}), rig)
+        yield from self._recorder(status.get("recorder", {}), rig)
+
+    @staticmethod
+    def _service(status: dict[str, Any], rig: str) -> Iterator[Metric]:
+        info = GaugeMetricFamily(f"{PREFIX}_info", "The service: always 1, its version as a label.", labels=["rig", "version"])  # fmt: skip
+        info.add_metric([rig, str(status.get("version", ""))], 1.0)
+        yield info
+        up = GaugeMetricFamily(f"{PREFIX}_uptime_seconds", "Seconds since the service started.", labels=["rig"])  # fmt: skip
+        up.add_metric([rig], float(status.get("uptime_s", 0.0)))
+        yield up
+
+    @staticmethod
+    def _cameras(cameras: dict[str, Any], rig: str) -> Iterator[Metric]:
+        labels = ["rig", "camera"]
+        fps = GaugeMetricFamily(f"{PREFIX}_camera_fps", "Frames published per second, per camera.", labels=labels)  # fmt: skip
+        connected = GaugeMetricFamily(f"{PREFIX}_camera_connected", "1 while the camera streams.", labels=labels)  # fmt: skip
+        counters = {
+            key: CounterMetricFamily(f"{PREFIX}_camera_{name}", text, labels=labels)
+            for key, name, text in (
+                ("published", "frames_published", "Frames published."),
+                ("dropped", "frames_dropped", "Frames the device numbered but never delivered."),
+                ("late", "frames_late", "Frames that arrived after their set was published."),
+                ("missing_from_sets", "sets_missed", "Sets published without this camera."),
+                ("reconnects", "reconnects", "Reconnections after the camera was lost."),
+                ("rejected", "frames_rejected", "Frames refused for a shape the camera has not."),
+            )
+        }
+        latency = GaugeMetricFamily(
+            f"{PREFIX}_camera_publish_latency_seconds",
+            "From the frame's arrival on the host to its publication, by quantile.",
+            labels=[*labels, "quantile"],
+        )
+        for name, cam in cameras.items():
+            fps.add_metric([rig, name], float(cam.get("fps", 0.0)))
+            connected.add_metric([rig, name], 1.0 if cam.get("connected") else 0.0)
+            for key, family in counters.items():
+                family.add_metric([rig, name], float(cam.get(key, 0)))
+            for q, key in (("0.5", "p50"), ("0.99", "p99")):
+                value = _ms(cam.get("latency_ms", {}).get(key))
+                if value is not None:
+                    latency.add_metric([rig, name, q], value)
+        yield fps
+        yield connected
+        yield from counters.values()
+        yield latency
+
+    @staticmethod
+    def _sets(sets: dict[str, Any], rig: str) -> Iterator[Metric]:
+        rate = GaugeMetricFamily(f"{PREFIX}_sets_per_second", "Synchronised sets published per second.", labels=["rig"])  # fmt: skip
+        rate.add_metric([rig], float(sets.get("rate", 0.0)))
+        yield rate
+        for key, text in (
+            ("published", "Synchronised sets published."),
+            ("complete", "Sets with every camera."),
+            ("partial", "Sets missing a camera."),
+            ("dropped", "Sets dropped before publication (the publisher fell behind)."),
+        ):
+            family = CounterMetricFamily(f"{PREFIX}_sets_{key}", text, labels=["rig"])
+            family.add_metric([rig], float(sets.get(key, 0)))
+            yield family
+        skew = GaugeMetricFamily(
+            f"{PREFIX}_sync_skew_seconds",
+            "Spread of a set's aligned capture times over recent sets (quantile 0.5, and 1 = max).",
+            labels=["rig", "quantile"],
+        )
+        for q, key in (("0.5", "skew_ms_p50"), ("1", "skew_ms_max")):
+            value = _ms(sets.get(key))
+            if value is not None:
+                skew.add_metric([rig, q], value)
+        yield skew
+
+    @staticmethod
+    def _denoiser(den: dict[str, Any], rig: str) -> Iterator[Metric]:
+        enabled = GaugeMetricFamily(f"{PREFIX}_denoiser_enabled", "1 when the service denoises.", labels=["rig"])  # fmt: skip
+        enabled.add_metric([rig], 1.0 if den.get("enabled") else 0.0)
+        yield enabled
+        if not den.get("enabled"):
+            return
+        for key, name, text in (
+            ("sets_done", "sets_denoised", "Sets denoised."),
+            ("frames_done", "frames_denoised", "Depth frames denoised."),
+            ("skipped", "sets_skipped", "Sets not denoised because a newer one was waiting."),
+            ("errors", "errors", "Denoising failures."),
+        ):
+            family = CounterMetricFamily(f"{PREFIX}_denoiser_{name}", text, labels=["rig"])
+            family.add_metric([rig], float(den.get(key, 0)))
+            yield family
+        latency = GaugeMetricFamily(
+            f"{PREFIX}_denoiser_latency_seconds",
+            "Inference time of one set, by quantile.",
+            labels=["rig", "quantile"],
+        )
+        value = _ms(den.get("latency_ms_p50"))
+        if value is not None:
+            latency.add_metric([rig, "0.5"], value)
+        yield latency
+
+    @staticmethod
+    def _recorder(rec: dict[str, Any], rig: str) -> Iterator[Metric]:
+        state = GaugeMetricFamily(f"{PREFIX}_recorder_state", "1 for the recorder's state.", labels=["rig", "state"])  # fmt: skip
+        current = rec.get("state", "off")
+        for name in _RECORDER_STATES:
+            state.add_metric([rig, name], 1.0 if name == current else 0.0)
+        yield state
+        for key, name, text in (
+            ("sets_written", "sets_written", "Sets written to the recording."),
+            ("sets_dropped", "sets_dropped", "Sets dropped because the disk fell behind."),
+            ("bytes", "written_bytes", "Bytes written to the recording."),
+        ):
+            family = CounterMetricFamily(f"{PREFIX}_recorder_{name}", text, labels=["rig"])
+            family.add_metric([rig], float(rec.get(key, 0)))
+            yield family
+        if rec.get("free_bytes") is not None:
+            free = GaugeMetricFamily(f"{PREFIX}_recorder_disk_free_bytes", "Free space where the recording goes.", labels=["rig"])  # fmt: skip
+            free.add_metric([rig], float(rec["free_bytes"]))
+            yield free
+
+
+class MetricsServer:
+    """prometheus-client's HTTP server on `bind:port` (port 0: a free one, see `.port`)."""
+
+    def __init__(self, status: Callable[[], dict[str, Any]], port: int, bind: str = "127.0.0.1") -> None:  # fmt: skip
+        self.registry = CollectorRegistry(auto_describe=False)
+        self.registry.register(StatusCollector(status))
+        try:
+            self._server, self._thread = start_http_server(port, addr=bind, registry=self.registry)
+        except OSError as exc:
+            raise ConfigError(
+                f"metrics: cannot listen on {bind}:{port} ({exc.strerror or exc}); pick another "
+                "port (--metrics-port) or stop what uses it"
+            ) from None
+        self.port = int(self._server.server_address[1])
+        self.bind = bind
+        log.info("metrics on http://%s:%d/metrics", bind, self.port)
+
+    def close(self) -> None:
+        self._server.shutdown()
+        self._server.server_close()
+        self._thread.join(5.0)

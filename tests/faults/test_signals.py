@@ -1,0 +1,47 @@
+"""Stopping a recording service by signal: SIGTERM and SIGINT end it cleanly (exit 0) with
+every listed set complete and nothing queued lost; after SIGKILL every listed set is still
+complete."""
+
+from __future__ import annotations
+
+import re
+import signal
+from pathlib import Path
+
+import pytest
+from conftest import endpoint, free_port, wait_until
+
+from capture_service.recording.format import RecordingReader
+
+pytestmark = pytest.mark.slow
+CAMERAS = ["cam0", "cam1", "cam2", "cam3"]
+
+
+def _listed(folder: Path) -> int:
+    index = folder / "sets.jsonl"
+    return index.read_bytes().count(b"\n") if index.exists() else 0
+
+
+@pytest.mark.parametrize(
+    "sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL], ids=lambda s: s.name
+)
+def test_a_signal_during_recording_leaves_only_complete_sets(service_process, tmp_path: Path, sig):  # fmt: skip
+    folder = tmp_path / "rec"
+    service = service_process("record", str(folder), "--duration", "60", "--listen", endpoint(free_port()))  # fmt: skip
+    assert wait_until(lambda: _listed(folder) >= 10, 60), service.output[-2000:]
+    service.proc.send_signal(sig)
+    code = service.proc.wait(60)
+    sets = list(RecordingReader(folder).sets())
+    for s in sets:
+        frames = s.load()
+        assert sorted(frames) == CAMERAS
+        assert all(d.shape == (360, 640) and i.shape == (360, 640) for d, i, _ in frames.values())
+    if sig == signal.SIGKILL:
+        assert code == -signal.SIGKILL and len(sets) >= 10
+        return
+    assert code == 0, service.output[-3000:]
+    out = service.output
+    assert f"received {sig.name}, shutting down" in out and "Traceback" not in out
+    # what the recorder said it wrote is what the index lists: the queue was written out
+    written = re.findall(r"'sets_written': (\d+)", out)
+    assert written and int(written[-1]) == len(sets)

@@ -1,0 +1,66 @@
+"""A subscriber that stops reading takes nothing from anyone else: capture keeps its rate, the
+service drops nothing, and another subscriber still gets every frame."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+import zenoh
+from conftest import endpoint, free_port, wait_until
+
+from capture_service.client import CaptureClient, ImageMessage
+
+pytestmark = pytest.mark.slow
+
+
+def test_a_stalled_subscriber_slows_nobody_else(service_process):
+    ep = endpoint(free_port())
+    service = service_process("run", "--no-denoise", "--duration", "60", "--listen", ep)
+    assert wait_until(lambda: "publishing under" in service.output, 60), service.output[-2000:]
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    stalled = zenoh.open(conf)
+    release = threading.Event()
+    got = [0]
+
+    def stuck(sample: zenoh.Sample) -> None:  # never returns until the end: its session stalls
+        got[0] += 1
+        release.wait(30)
+
+    # a FIFO nobody reads fills up and then blocks its session's network thread as well
+    unread = stalled.declare_subscriber("capture/mock/**", zenoh.handlers.FifoChannel(4))
+    blocked = stalled.declare_subscriber("capture/mock/*/depth/raw", stuck)
+    try:
+        with CaptureClient(connect=[ep]) as client:
+            raw = client.subscribe("capture/mock/*/depth/raw", buffer=2048)
+            assert wait_until(lambda: got[0] > 0, 20)
+            time.sleep(1.0)  # the stalled session's buffers fill up
+            while raw.get(timeout=0) is not None:
+                pass
+            before = client.status("mock")[0]
+            counts: dict[str, int] = {}
+            end = time.monotonic() + 4.0
+            while time.monotonic() < end:
+                msg = raw.get(timeout=0.1)
+                if isinstance(msg, ImageMessage):
+                    counts[msg.meta["camera"]] = counts.get(msg.meta["camera"], 0) + 1
+            after = client.status("mock")[0]
+    finally:
+        release.set()
+        blocked.undeclare()
+        unread.undeclare()
+        stalled.close()
+    # the other subscriber: every camera at its rate (30 a second, 4 s)
+    assert sorted(counts) == ["cam0", "cam1", "cam2", "cam3"]
+    assert all(n >= 100 for n in counts.values()), counts
+    published = after["cameras"]["cam0"]["published"] - before["cameras"]["cam0"]["published"]
+    assert published >= 100 and counts["cam0"] >= 0.95 * published - 30
+    assert after["sets"]["dropped"] == 0 and all(c["fps"] > 25 for c in after["cameras"].values())  # fmt: skip
+    assert 1 <= got[0] <= 8  # the stalled callbacks really stalled (one per Zenoh thread)
+    service.stop()
+    assert service.proc.returncode == 0

@@ -1,0 +1,71 @@
+"""`run --ros2`: the running service's ROS 2 images, read by a plain Zenoh subscriber connected
+to the service and decoded with rosbags, carry the very pixels and capture times of the
+native frames."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import endpoint, free_port, wait_until
+
+from capture_service.client import CaptureClient, ImageMessage
+
+rosbags = pytest.importorskip("rosbags.typesys")
+pytestmark = pytest.mark.slow
+
+
+def test_the_service_publishes_ros2_images_of_its_native_frames(service_process):
+    ts = rosbags.get_typestore(rosbags.Stores.ROS2_JAZZY)
+    ep = endpoint(free_port())
+    service = service_process("run", "--ros2", "--no-denoise", "--duration", "40", "--listen", ep)
+    assert wait_until(lambda: "publishing under" in service.output, 60), service.output[-2000:]
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    ros_images: dict[tuple[str, int], np.ndarray] = {}
+    infos: list[str] = []
+    lock = threading.Lock()
+
+    def on_ros(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if "/depth/image_rect_raw/sensor_msgs::msg::dds_::Image_/RIHS01_" in key:
+            msg = ts.deserialize_cdr(sample.payload.to_bytes(), "sensor_msgs/msg/Image")
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            camera = key.split("/")[2]
+            assert msg.encoding == "16UC1" and msg.step == 2 * msg.width
+            assert msg.header.frame_id == f"mock_{camera}_depth_optical_frame"
+            with lock:
+                ros_images[(camera, stamp)] = np.frombuffer(bytes(msg.data), "<u2").reshape(msg.height, msg.width)  # fmt: skip
+        elif "/depth/camera_info/" in key:
+            with lock:
+                infos.append(key)
+
+    ros = zenoh.open(conf)
+    try:
+        sub = ros.declare_subscriber("0/**", on_ros)
+        native: dict[tuple[str, int], np.ndarray] = {}
+        with CaptureClient(connect=[ep]) as client:
+            raw = client.subscribe("capture/mock/*/depth/raw", buffer=512)
+            assert wait_until(lambda: len(ros_images) >= 40, 30), service.output[-2000:]
+            end = 0
+            while len(native) < 40 and end < 400:
+                end += 1
+                msg = raw.get(timeout=0.2)
+                if isinstance(msg, ImageMessage):
+                    native[(msg.meta["camera"], msg.meta["t_sync_ns"])] = msg.image.copy()
+            status = client.status("mock")[0]
+        sub.undeclare()
+    finally:
+        ros.close()
+    with lock:
+        both = set(native) & set(ros_images)
+        assert len(both) >= 10, (len(native), len(ros_images))
+        for key in both:
+            assert np.array_equal(native[key], ros_images[key])
+        assert infos
+    assert status["ros2"] == {"enabled": True, "errors": 0}
+    assert status["sets"]["dropped"] == 0
