@@ -33,6 +33,7 @@ from capture_service.config import ZenohConfig
 from capture_service.frames import CameraInfo, Frame, Intrinsics
 from capture_service.transport.keys import Keys
 from capture_service.transport.publisher import RigPublisher
+from capture_service.transport.ros2 import Ros2Publisher
 from capture_service.transport.session import build_config, open_session
 
 CAMERAS = ["cam0", "cam1", "cam2", "cam3"]
@@ -45,19 +46,25 @@ FPS = 30
 def publish(
     mode: str, connect: str, width: int, height: int, seconds: float, congestion: str
 ) -> None:
-    session = open_session(build_config(ZenohConfig(listen=[], connect=[connect])))
+    conf = build_config(ZenohConfig(listen=[], connect=[connect]))
+    if mode == "bare":  # bare Zenoh as it comes: its own shared-memory transport optimisation
+        conf.insert_json5("transport/shared_memory/transport_optimization/enabled", "true")
+    session = open_session(conf)
+    cpu0 = time.process_time()
     rng = np.random.default_rng(0)
     depth = {c: rng.integers(0, 8000, (height, width), dtype=np.uint16) for c in CAMERAS}
     ir = {c: rng.integers(0, 255, (height, width), dtype=np.uint8) for c in CAMERAS}
     intr = Intrinsics(width, height, 500.0, 500.0, width / 2, height / 2)
     time.sleep(1.5)  # let the subscription reach us
     n_frames = int(seconds * FPS)
-    if mode == "service":
+    if mode in ("service", "service+ros2"):
         infos = [
             CameraInfo(c, c, width, height, FPS, 0.001, intr, np.eye(4), "none", "-", "mock")
             for c in CAMERAS
         ]
-        pub = RigPublisher(session, Keys("bench", "rig"), infos, congestion=congestion)
+        # as the service publishes: frames in its own shared-memory pool
+        pub = RigPublisher(session, Keys("bench", "rig"), infos, congestion=congestion, shm_pool_bytes=64 << 20)  # fmt: skip
+        ros2 = Ros2Publisher(session, "rig", infos) if mode == "service+ros2" else None
         t0 = time.monotonic()
         for k in range(n_frames):
             _sleep_until(t0 + k / FPS)
@@ -65,6 +72,12 @@ def publish(
                 t = time.time_ns()
                 frame = Frame(c, c, depth[c], ir[c], 0.001, k, t, t, t, intr)
                 pub.publish_frame(frame, k, t)
+            if ros2 is not None:  # after the native topics, as the service does
+                for c in CAMERAS:
+                    t = time.time_ns()
+                    ros2.publish_frame(Frame(c, c, depth[c], ir[c], 0.001, k, t, t, t, intr), t)
+        if ros2 is not None:
+            ros2.close()
         pub.close()
     else:
         import zenoh
@@ -90,8 +103,10 @@ def publish(
                 )
         for p in pubs.values():
             p.undeclare()
+    cpu = time.process_time() - cpu0
     time.sleep(1.0)
     session.close()
+    print(json.dumps({"publisher_cpu_s": cpu}), flush=True)
 
 
 def _sleep_until(t: float) -> None:
@@ -110,9 +125,16 @@ def run_case(mode: str, width: int, height: int, seconds: float, congestion: str
     nbytes = 0
     received = 0
     lock = threading.Lock()
-    if mode == "service":
+    ros_received = [0]
+    if mode in ("service", "service+ros2"):
         client = CaptureClient(listen=[listen], connect=[], prefix="bench")
         stream = client.subscribe("bench/rig/**", buffer=64)
+        if mode == "service+ros2":  # a ROS 2 consumer too: the ROS topics are really sent
+
+            def on_ros(sample) -> None:  # type: ignore[no-untyped-def]
+                ros_received[0] += 1
+
+            ros_sub = client.session.declare_subscriber("0/**", on_ros)
         stop = threading.Event()
 
         def consume() -> None:
@@ -158,11 +180,16 @@ def run_case(mode: str, width: int, height: int, seconds: float, congestion: str
             str(seconds),
             "--congestion",
             congestion,
-        ]
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
     )
-    child.wait(seconds + 60)
+    out, _ = child.communicate(timeout=seconds + 60)
+    cpu_s = json.loads(out.strip().splitlines()[-1])["publisher_cpu_s"]
     time.sleep(0.5)
-    if mode == "service":
+    if mode in ("service", "service+ros2"):
+        if mode == "service+ros2":
+            ros_sub.undeclare()
         stop.set()
         consumer.join(5)
         dropped_by_ring = stream.dropped
@@ -184,6 +211,8 @@ def run_case(mode: str, width: int, height: int, seconds: float, congestion: str
         "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
         "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
         "throughput_MBps": nbytes / seconds / 1e6,
+        "publisher_cpu_ms_per_set": 1000 * cpu_s / int(seconds * FPS),
+        "ros2_received": ros_received[0],
     }
 
 
@@ -192,7 +221,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--role", default="sub", choices=["sub", "pub"])
-    ap.add_argument("--mode", default="service", choices=["service", "bare"])
+    ap.add_argument("--mode", default="service", choices=["service", "bare", "service+ros2"])
     ap.add_argument("--connect", default="")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=360)
@@ -209,7 +238,7 @@ def main() -> None:
     for size in args.sizes.split(","):
         w, h = (int(v) for v in size.split("x"))
         for _ in range(args.repeats):
-            for mode in ("bare", "service"):  # interleaved so both see the same machine state
+            for mode in ("bare", "service", "service+ros2"):  # interleaved: the same machine state
                 row = run_case(mode, w, h, args.seconds, args.congestion)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
@@ -227,6 +256,10 @@ def main() -> None:
             "p99_ratio_service_over_bare": med("service", "latency_ms_p99") / med("bare", "latency_ms_p99"),
             "bare_loss": med("bare", "loss"), "service_loss": med("service", "loss"),
             "service_MBps": med("service", "throughput_MBps"),
+            "ros2_p99_ms": med("service+ros2", "latency_ms_p99"), "ros2_loss": med("service+ros2", "loss"),
+            "p99_ratio_ros2_over_service": med("service+ros2", "latency_ms_p99") / med("service", "latency_ms_p99"),
+            "publisher_cpu_ms_per_set": {m: med(m, "publisher_cpu_ms_per_set") for m in ("bare", "service", "service+ros2")},
+            "cpu_ratio_ros2_over_service": med("service+ros2", "publisher_cpu_ms_per_set") / med("service", "publisher_cpu_ms_per_set"),
         })  # fmt: skip
     result = {
         "benchmark": "transport",

@@ -28,7 +28,12 @@ from capture_service.sync import SyncAssembler, SyncMonitor
 from capture_service.systemd import Notifier
 from capture_service.transport.keys import Keys
 from capture_service.transport.publisher import RigPublisher
-from capture_service.transport.session import build_config, exposure_warnings, open_session
+from capture_service.transport.session import (
+    build_config,
+    check_listen_ports,
+    exposure_warnings,
+    open_session,
+)
 from capture_service.viewer.sink import SinkSpec, spec_from_config
 
 log = logging.getLogger(__name__)
@@ -119,6 +124,7 @@ class CaptureService:
     # --- life cycle ------------------------------------------------------------------------
 
     def start(self) -> None:
+        check_listen_ports(self._zenoh_conf)
         sources = create_sources(self.config, self._devices)
         cam = self.config.cameras[0]
         dcfg = self.config.denoiser

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import re
+import socket
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -105,6 +107,33 @@ def _insert(conf: zenoh.Config, key: str, value: object) -> None:
         conf.insert_json5(key, json.dumps(value))
     except Exception as exc:
         raise ConfigError(f"zenoh setting {key} = {value!r} was refused: {exc}") from None
+
+
+def check_listen_ports(conf: zenoh.Config) -> None:
+    """Fail at once on a TCP listen port another program holds, before the seconds of
+    loading a model and preparing cameras (Zenoh would refuse it only when the session opens).
+    """
+    listen = json.loads(conf.get_json("listen/endpoints") or "null")
+    if isinstance(listen, dict):
+        mode = json.loads(conf.get_json("mode") or '"peer"') or "peer"
+        listen = listen.get(mode) or []
+    for ep in listen or []:
+        proto, _, rest = str(ep).partition("/")
+        host, _, port = rest.split("#", 1)[0].rpartition(":")
+        if proto != "tcp" or not port.isdigit() or int(port) == 0:
+            continue
+        host = host.strip("[]")
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind((host, int(port)))
+            except OSError as exc:
+                if exc.errno == errno.EADDRINUSE:
+                    raise ConfigError(
+                        f"cannot listen on {ep}: the port is in use (is a capture service "
+                        "already running?); stop that process or pick another --listen endpoint"
+                    ) from None
+                # anything else (an address not on this host, ...): Zenoh's own message
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:

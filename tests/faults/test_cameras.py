@@ -93,7 +93,7 @@ def test_a_slave_without_its_sync_cable_is_reported(tmp_path, service_process):
 
     from capture_service.config import load_config
 
-    config = Path(__file__).parents[1] / "deploy" / "mock-rig-sync-fault.yaml"
+    config = Path(__file__).parents[2] / "deploy" / "mock-rig-sync-fault.yaml"
     assert not load_config(config).cameras[2].mock.sync_cable
     port = free_port()
     service = service_process(

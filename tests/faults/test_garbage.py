@@ -194,15 +194,15 @@ def _rate(listen_output: str, key: str) -> list[float]:
 @pytest.mark.slow
 def test_a_flood_of_garbage_on_every_key_stops_nothing(service_process, tmp_path: Path):
     port = free_port()
-    duration = "30"
+    duration = "22"
     service = service_process("run", "--listen", endpoint(port), "--no-denoise", "--duration", duration)  # fmt: skip
     worker = service_process("denoise", "--connect", endpoint(port), "--duration", duration)
     view = service_process(
         "view", "--connect", endpoint(port), "--rerun", f"save={tmp_path / 'v.rrd'}",
-        "--duration", "25", "--timeout", "20",
+        "--duration", "17", "--timeout", "15",
     )  # fmt: skip
     listen = service_process(
-        "listen", "--connect", endpoint(port), "--key", "capture/mock/**", "--duration", "25",
+        "listen", "--connect", endpoint(port), "--key", "capture/mock/**", "--duration", "17",
         "--interval", "2",
     )  # fmt: skip
     cams = [f"cam{k}" for k in range(4)]

@@ -1,6 +1,6 @@
 """Stopping a recording service by signal: SIGTERM and SIGINT end it cleanly (exit 0) with
-every listed set complete and nothing queued lost; after SIGKILL every listed set is still
-complete."""
+every listed set complete and nothing queued lost. (SIGKILL at random moments, and resuming
+after it: tests/test_recording.py.)"""
 
 from __future__ import annotations
 
@@ -22,9 +22,7 @@ def _listed(folder: Path) -> int:
     return index.read_bytes().count(b"\n") if index.exists() else 0
 
 
-@pytest.mark.parametrize(
-    "sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL], ids=lambda s: s.name
-)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=lambda s: s.name)
 def test_a_signal_during_recording_leaves_only_complete_sets(service_process, tmp_path: Path, sig):  # fmt: skip
     folder = tmp_path / "rec"
     service = service_process("record", str(folder), "--duration", "60", "--listen", endpoint(free_port()))  # fmt: skip
@@ -36,9 +34,6 @@ def test_a_signal_during_recording_leaves_only_complete_sets(service_process, tm
         frames = s.load()
         assert sorted(frames) == CAMERAS
         assert all(d.shape == (360, 640) and i.shape == (360, 640) for d, i, _ in frames.values())
-    if sig == signal.SIGKILL:
-        assert code == -signal.SIGKILL and len(sets) >= 10
-        return
     assert code == 0, service.output[-3000:]
     out = service.output
     assert f"received {sig.name}, shutting down" in out and "Traceback" not in out
