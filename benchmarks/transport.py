@@ -64,7 +64,7 @@ def publish(
         ]
         # as the service publishes: frames in its own shared-memory pool
         pub = RigPublisher(session, Keys("bench", "rig"), infos, congestion=congestion, shm_pool_bytes=64 << 20)  # fmt: skip
-        ros2 = Ros2Publisher(session, "rig", infos) if mode == "service+ros2" else None
+        ros2 = Ros2Publisher(session, "rig", infos, shm=pub.shm) if mode == "service+ros2" else None
         t0 = time.monotonic()
         for k in range(n_frames):
             _sleep_until(t0 + k / FPS)

@@ -166,6 +166,7 @@ class CaptureService:
                 self.ros2 = Ros2Publisher(
                     self.session, self.config.rig, infos, domain_id=r.domain_id,
                     denoised=denoiser is not None or isolated, topics=set(r.topics),
+                    shm=self.publisher.shm,
                 )  # fmt: skip
             except ValueError as exc:  # camera names that collide as ROS names
                 self.publisher.close()

@@ -24,7 +24,7 @@ import re
 import struct
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,6 +34,7 @@ import zenoh
 import zenoh.ext
 
 from capture_service.frames import CameraInfo, Frame, Intrinsics, check_z16
+from capture_service.transport.shm import ShmPayloads
 
 log = logging.getLogger(__name__)
 
@@ -536,11 +537,19 @@ class _Topic:
         # the token last: the graph announces a publisher that can already publish
         self._token = session.liveliness().declare_token(token_key)
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload_of: Callable[[], bytes], shm: ShmPayloads | None = None) -> None:
+        """Serialise and send, unless nobody subscribes: the CDR of a frame and its put cost
+        milliseconds that a rig without ROS 2 consumers should not pay. (An advanced publisher
+        always sends: its cache serves late joiners.)"""
+        status = getattr(self._pub, "matching_status", None)
+        if status is not None and not status.matching:
+            return
+        payload = payload_of()
         with self._lock:
             seq = self._seq
             self._seq += 1
-            self._pub.put(payload, attachment=attachment(seq, time.time_ns(), self.gid))
+            data = shm.wrap(payload) if shm is not None else payload
+            self._pub.put(data, attachment=attachment(seq, time.time_ns(), self.gid))
 
     def close(self) -> None:
         for entity in (self._token, self._pub):
@@ -567,7 +576,11 @@ class Ros2Publisher:
         domain_id: int = 0,
         denoised: bool = True,
         topics: set[str] | None = None,
+        shm: ShmPayloads | None = None,
     ) -> None:
+        """`shm`: the service's shared-memory payloads, so local ROS 2 subscribers get frames
+        the way native ones do."""
+        self.shm = shm
         if not 0 <= domain_id <= 232:
             raise ValueError(f"ROS_DOMAIN_ID must be in 0..232, not {domain_id}")
         wanted = set(TOPICS if topics is None else topics)
@@ -667,7 +680,7 @@ class Ros2Publisher:
     def _put(self, camera: str, kind: str, payload_of: Any) -> None:
         topic = self._topics.get((camera, kind))
         if topic is not None and not self._closed:
-            topic.put(payload_of())
+            topic.put(payload_of, self.shm)
 
     def _known(self, camera: str) -> None:
         if camera not in self._infos:
