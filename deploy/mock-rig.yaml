@@ -7,6 +7,7 @@ zenoh:
   connect: []
   multicast_scouting: false
   shared_memory: true
+  shm_pool_mb: 64      # frames to local subscribers; copies when readers hold it all
   prefix: capture
   congestion_control: drop
 sync:
@@ -22,6 +23,23 @@ calibration: null      # the built-in H-frame calibration
 mock:
   seed: 0
   truth: false
+  board: null          # a ChArUco board SPEC for `capture-service calibrate` (docs/calibration.md)
+recorder:
+  enabled: false       # `run --record DIR` turns it on
+  # directory: recordings (the default, in the working directory; a path written here is taken from this file's folder)
+  every: 1
+  allow_partial: false
+  queue_sets: 16       # sets waiting for the disk; the oldest is dropped beyond
+  min_free_gb: 1
+  max_gb: null
+  max_write_mb_s: null
+  allowed_roots: []    # where @control/record/start may record; the directory when empty
+metrics:
+  port: null           # Prometheus text on http://127.0.0.1:PORT/metrics; `run --metrics-port`
+  bind: 127.0.0.1
+ros2:
+  enabled: false       # `run --ros2`: the ROS 2 topics as rmw_zenoh publishes them
+  domain_id: 0
 viewer:
   mode: none           # spawn | connect | serve | save; `run --rerun MODE` overrides
   target: null         # connect: rerun+http://HOST:PORT/proxy; spawn/serve: port; save: file
