@@ -77,6 +77,36 @@ def _plot(samples: list[dict], path: Path) -> None:
     cv2.imwrite(str(path), img)
 
 
+def markdown(result: dict, command: str) -> str:
+    """The summary beside the JSON."""
+    met = result["targets_met"]
+    yes = {True: "met", False: "**not met**"}
+    return f"""# Soak
+
+`{command}` on {result["date"]}, {result["machine"]} (this project's VM, no GPU).
+
+The service on the built-in mock rig (4 x 640x360 x 30 fps, hardware-synced) for
+{result["minutes"]:g} minutes with the shipped denoiser (in the service, OpenVINO fp32), recording one set in
+30 to PNG, and `capture-service view --rerun save=...` logging one set in 15 over Zenoh;
+sampled every 10 s (`soak.json`, plot `soak.png`: RSS, fps, publish latency p99).
+
+| figure | value | target |
+|---|---|---|
+| service RSS after 1 min -> at the end | {result["rss_mb_at_1min"]:.1f} -> {result["rss_mb_at_end"]:.1f} MB ({100 * result["rss_growth"]:+.2f} %) | < 5 % growth: {yes[met["rss_growth_below_5_percent"]]} |
+| fps, first 5 min -> last 5 min (median of cameras' means) | {result["fps_first_5min"]:.2f} -> {result["fps_last_5min"]:.2f} (x{result["fps_ratio_last_over_first"]:.3f}) | no decay (>= 0.97): {yes[met["no_fps_decay"]]} |
+| threads (min, max after 1 min) | {result["threads"][0]}, {result["threads"][1]} | constant: {yes[met["threads_constant"]]} |
+| open file descriptors (min, max after 1 min) | {result["fds"][0]}, {result["fds"][1]} | constant: {yes[met["fds_constant"]]} |
+| publish latency p99 (median of samples) | {result["latency_p99_ms_median"]:.1f} ms | |
+| sets published / dropped | {result["sets_published"]} / {result["sets_dropped"]} | |
+| sets denoised / recorded | {result["denoised_sets"]} / {result["recorded_sets"]} | |
+| exit status after SIGTERM | {result["exit_code"]} | 0 |
+
+The denoiser keeps up with about one set in {result["sets_published"] / max(result["denoised_sets"] or 1, 1):.0f} on these two cores
+(it takes the newest set when it is free, by design); capture, publishing and recording keep
+their rates beside it.
+"""
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("--minutes", type=float, default=30.0)
@@ -168,6 +198,8 @@ def main() -> None:
     }
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     _plot(samples, args.out.with_suffix(".png"))
+    command = "python benchmarks/soak.py " + " ".join(sys.argv[1:])
+    args.out.with_suffix(".md").write_text(markdown(result, command))
     print(json.dumps({k: v for k, v in result.items() if k != "samples"}, indent=2))
     shutil.rmtree(work, ignore_errors=True)
 
