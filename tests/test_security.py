@@ -162,7 +162,7 @@ def test_a_wrong_password_is_refused_when_the_session_opens(connect: Connect) ->
         },
     }
     for case, overrides in refused.items():
-        with pytest.raises(ConfigError, match="Unable to connect to tls/localhost"):
+        with pytest.raises(ConfigError, match=r"Unable to connect to tls/localhost.*: nothing answers there, or it refused this identity; check .* certificate, user and password"):  # fmt: skip
             connect("viewer", overrides)
             pytest.fail(f"{case}: the session opened")
 

@@ -136,6 +136,15 @@ def check_listen_ports(conf: zenoh.Config) -> None:
                 # anything else (an address not on this host, ...): Zenoh's own message
 
 
+def _has_identity(conf: zenoh.Config, endpoints: list[str]) -> bool:
+    """Whether the session presents credentials: a user name, or TLS to the endpoints."""
+    try:
+        user = json.loads(conf.get_json("transport/auth/usrpwd/user") or "null")
+    except Exception:  # a key this Zenoh does not know
+        user = None
+    return bool(user) or any(ep.startswith(("tls/", "quic/")) for ep in endpoints)
+
+
 def open_session(conf: zenoh.Config) -> zenoh.Session:
     """`zenoh.open`, its errors turned into one plain sentence (no Rust source paths)."""
     _init_zenoh_logging()
@@ -153,6 +162,14 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         if unreachable:
             found = re.findall(r"(?:tcp|udp|tls|quic|ws|unixsock-stream)/[^\s\])]+", unreachable.group(1))  # fmt: skip
             where = ", ".join(found) if found else unreachable.group(1)
+            if _has_identity(conf, found):
+                # a router that refuses a certificate or a password closes the connection
+                # during the handshake, which Zenoh reports exactly like nobody listening
+                raise ConfigError(
+                    f"Unable to connect to {where}: nothing answers there, or it refused this "
+                    "identity; check that the router runs, and the certificate, user and "
+                    "password in the Zenoh config (docs/security.md)"
+                ) from None
             raise ConfigError(
                 f"Unable to connect to {where}: no capture service answers there; start "
                 "`capture-service run` first, or point --connect at it"
