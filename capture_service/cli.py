@@ -55,6 +55,36 @@ def _add_engine_flags(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_pipeline_flags(p: argparse.ArgumentParser) -> None:
+    """What the running service does with its sets: `run`'s and `replay`'s flags alike
+    (`_apply_run_flags` reads them)."""
+    p.add_argument(
+        "--denoise", nargs="?", const=DEFAULT_MODEL, type=Path, metavar="MODEL.onnx",
+        help=f"denoise with this model (default: the shipped {DEFAULT_MODEL.name})",
+    )  # fmt: skip
+    p.add_argument(
+        "--no-denoise", action="store_true", help="publish raw depth only (no depth/denoised)"
+    )
+    p.add_argument(
+        "--record", type=Path, metavar="DIR",
+        help="also record the synchronised sets into DIR (docs/recording-format.md)",
+    )  # fmt: skip
+    p.add_argument(
+        "--ros2", action="store_true",
+        help="also publish ROS 2 topics through rmw_zenoh's format (docs/ros2.md)",
+    )  # fmt: skip
+    p.add_argument(
+        "--metrics-port", type=int, metavar="PORT",
+        help="serve Prometheus metrics on http://127.0.0.1:PORT/metrics (metrics.bind for more)",
+    )  # fmt: skip
+    p.add_argument(
+        "--rerun", metavar="MODE",
+        help="live view in Rerun: spawn[=PORT], connect[=URL], serve[=PORT], save=PATH or none "
+        "(overrides the config's viewer section)",
+    )  # fmt: skip
+    _add_zenoh_flags(p, "default tcp/127.0.0.1:7447")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="capture-service",
@@ -75,36 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="without --config: run every attached RealSense camera instead of the mock rig",
     )
     run.add_argument("--truth", action="store_true", help="mock rig: also publish the clean depth")
-    run.add_argument(
-        "--denoise",
-        nargs="?",
-        const=DEFAULT_MODEL,
-        type=Path,
-        metavar="MODEL.onnx",
-        help=f"denoise with this model (default: the shipped {DEFAULT_MODEL.name})",
-    )
-    run.add_argument(
-        "--no-denoise", action="store_true", help="publish raw depth only (no depth/denoised)"
-    )
-    run.add_argument(
-        "--record", type=Path, metavar="DIR",
-        help="also record the synchronised sets into DIR (docs/recording-format.md)",
-    )  # fmt: skip
-    run.add_argument(
-        "--ros2", action="store_true",
-        help="also publish ROS 2 topics through rmw_zenoh's format (docs/ros2.md)",
-    )  # fmt: skip
-    run.add_argument(
-        "--metrics-port", type=int, metavar="PORT",
-        help="serve Prometheus metrics on http://127.0.0.1:PORT/metrics (metrics.bind for more)",
-    )  # fmt: skip
-    run.add_argument(
-        "--rerun",
-        metavar="MODE",
-        help="live view in Rerun: spawn[=PORT], connect[=URL], serve[=PORT], save=PATH or none "
-        "(overrides the config's viewer section)",
-    )
-    _add_zenoh_flags(run, "default tcp/127.0.0.1:7447")
+    _add_pipeline_flags(run)
     run.set_defaults(handler=cmd_run)
 
     view = sub.add_parser(
@@ -199,16 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="service config for everything but the cameras (Zenoh, denoiser, viewer, ...)",
     )  # fmt: skip
     replay.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    replay.add_argument(
-        "--denoise", nargs="?", const=DEFAULT_MODEL, type=Path, metavar="MODEL.onnx",
-        help=f"denoise with this model (default: the shipped {DEFAULT_MODEL.name})",
-    )  # fmt: skip
-    replay.add_argument("--no-denoise", action="store_true", help="publish raw depth only")
-    replay.add_argument("--record", type=Path, metavar="DIR", help="record the replayed sets")
-    replay.add_argument("--rerun", metavar="MODE", help="live view in Rerun (as for run)")
-    replay.add_argument("--ros2", action="store_true", help="also publish ROS 2 topics (as for run)")  # fmt: skip
-    replay.add_argument("--metrics-port", type=int, metavar="PORT", help="Prometheus metrics (as for run)")  # fmt: skip
-    _add_zenoh_flags(replay, "default tcp/127.0.0.1:7447")
+    _add_pipeline_flags(replay)
     replay.set_defaults(handler=cmd_replay)
 
     export_ddd = sub.add_parser(
@@ -482,9 +474,9 @@ def _apply_run_flags(config: Any, args: argparse.Namespace) -> None:
         config.denoiser.enabled = False
     if args.record is not None:
         config.recorder.enabled, config.recorder.directory = True, args.record
-    if getattr(args, "ros2", False):
+    if args.ros2:
         config.ros2.enabled = True
-    if getattr(args, "metrics_port", None) is not None:
+    if args.metrics_port is not None:
         if not 0 <= args.metrics_port <= 65535:
             raise UserError(f"--metrics-port {args.metrics_port}: give a port from 0 to 65535")
         config.metrics.port = args.metrics_port

@@ -17,20 +17,18 @@ them up the same way.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import stat
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import zenoh
 
 from capture_service.config import ZenohConfig
 from capture_service.errors import ConfigError
-from capture_service.transport.session import build_config, open_session
+from capture_service.transport.session import build_config, config_value, endpoints, open_session
 
 __all__ = ["check_router_config", "run_router"]
 
@@ -72,7 +70,7 @@ def run_router(
     """
     conf = build_config(ZenohConfig(mode="router"), listen=listen, config_file=config_file)
     where = str(config_file) if config_file is not None else "the router"
-    mode = _get(conf, "mode") or "peer"
+    mode = config_value(conf, "mode") or "peer"
     if mode != "router":
         raise ConfigError(
             f'{where}: mode is "{mode}", not "router"; this is a client\'s or peer\'s config '
@@ -89,11 +87,11 @@ def run_router(
         # log is the one place that sees who is on the lab's network
         links = session.info.declare_link_events_listener(_log_link)
         try:
-            endpoints = _listen_endpoints(conf)
+            listening = endpoints(conf, "listen")
             log.info(
                 "Zenoh router %s listening on %s",
                 session.zid(),
-                ", ".join(endpoints) if endpoints else "no endpoint (it only connects out)",
+                ", ".join(listening) if listening else "no endpoint (it only connects out)",
             )
             if ready is not None:
                 ready()
@@ -117,7 +115,7 @@ def check_router_config(path: Path | str) -> list[str]:
     """
     conf = build_config(ZenohConfig(mode="router"), config_file=Path(path))
     warnings = []
-    mode = _get(conf, "mode") or "peer"
+    mode = config_value(conf, "mode") or "peer"
     if mode != "router":
         warnings.append(f'mode is "{mode}", not "router": this is not a router\'s config')
     return warnings + _missing_files(conf) + _warnings(conf)
@@ -128,10 +126,10 @@ def check_router_config(path: Path | str) -> list[str]:
 
 def _warnings(conf: zenoh.Config) -> list[str]:
     warnings = []
-    endpoints = _listen_endpoints(conf)
-    mtls = _get(conf, "transport/link/tls/enable_mtls") is True
-    dictionary = _get(conf, "transport/auth/usrpwd/dictionary_file")
-    exposed = [ep for ep in endpoints if not _is_local(ep)]
+    listening = endpoints(conf, "listen")
+    mtls = config_value(conf, "transport/link/tls/enable_mtls") is True
+    dictionary = config_value(conf, "transport/auth/usrpwd/dictionary_file")
+    exposed = [ep for ep in listening if not _is_local(ep)]
     for ep in exposed:
         if _protocol(ep) not in _ENCRYPTED:
             warnings.append(
@@ -162,12 +160,12 @@ def _warnings(conf: zenoh.Config) -> list[str]:
             )
     else:
         warnings.extend(_credentials_warnings(Path(str(dictionary))))
-    if _get(conf, "access_control/enabled") is not True:
+    if config_value(conf, "access_control/enabled") is not True:
         warnings.append(
             "no access control (access_control/enabled is not true): every client that "
             "connects may publish on any key, including a rig's frames, and start recordings"
         )
-    elif _get(conf, "access_control/default_permission") == "allow":
+    elif config_value(conf, "access_control/default_permission") == "allow":
         warnings.append(
             'access_control/default_permission is "allow": a client may do everything that '
             'no rule denies; use "deny" and allow what each identity needs'
@@ -178,12 +176,12 @@ def _warnings(conf: zenoh.Config) -> list[str]:
 def _announce_warnings(conf: zenoh.Config) -> list[str]:
     warnings = []
     # Zenoh's own default (null) is on
-    if _get(conf, "scouting/multicast/enabled") is not False:
+    if config_value(conf, "scouting/multicast/enabled") is not False:
         warnings.append(
             "multicast scouting is on (scouting/multicast/enabled): the router announces "
             "itself on the local network"
         )
-    if _get(conf, "adminspace/enabled") is True:
+    if config_value(conf, "adminspace/enabled") is True:
         warnings.append(
             "the admin space is on (adminspace/enabled): clients may query the router's "
             "state and, with write permission, change its config"
@@ -217,7 +215,7 @@ def _credentials_warnings(path: Path) -> list[str]:
 def _missing_files(conf: zenoh.Config) -> list[str]:
     missing = []
     for key in _FILE_KEYS:
-        value = _get(conf, key)
+        value = config_value(conf, key)
         if value is None:
             continue
         path = Path(str(value))
@@ -232,13 +230,6 @@ def _missing_files(conf: zenoh.Config) -> list[str]:
     return missing
 
 
-def _listen_endpoints(conf: zenoh.Config) -> list[str]:
-    endpoints = _get(conf, "listen/endpoints") or []
-    if isinstance(endpoints, dict):  # per-mode lists (Zenoh's defaults): the router's
-        endpoints = endpoints.get("router") or []
-    return [str(ep) for ep in endpoints]
-
-
 def _protocol(endpoint: str) -> str:
     return endpoint.split("/", 1)[0]
 
@@ -249,13 +240,6 @@ def _is_local(endpoint: str) -> bool:
     address = endpoint.split("/", 1)[-1].split("?", 1)[0].split("#", 1)[0]
     host = address.rsplit(":", 1)[0]
     return host.startswith(_LOOPBACK_HOSTS)
-
-
-def _get(conf: zenoh.Config, key: str) -> Any:
-    try:
-        return json.loads(conf.get_json(key) or "null")
-    except Exception:  # a key this Zenoh version does not know: treat it as unset
-        return None
 
 
 def _log_link(event: zenoh.LinkEvent) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -31,6 +30,8 @@ from capture_service.transport.publisher import RigPublisher
 from capture_service.transport.session import (
     build_config,
     check_listen_ports,
+    config_value,
+    endpoints,
     exposure_warnings,
     open_session,
 )
@@ -169,9 +170,7 @@ class CaptureService:
                     shm=self.publisher.shm,
                 )  # fmt: skip
             except ValueError as exc:  # camera names that collide as ROS names
-                self.publisher.close()
-                self.session.close()
-                self._close_viewer()
+                self._undo_start()
                 raise ConfigError(f"ros2: {exc}") from None
         if worker_endpoint is not None:
             from capture_service.denoise.supervisor import WorkerSupervisor, worker_command
@@ -196,9 +195,7 @@ class CaptureService:
             try:
                 self.metrics = MetricsServer(self.status, self.config.metrics.port, self.config.metrics.bind)  # fmt: skip
             except BaseException:
-                self.publisher.close()
-                self.session.close()
-                self._close_viewer()
+                self._undo_start()
                 raise
         self._started_ns = time.monotonic_ns()
         self.readers = [CameraReader(s, self._on_frame, self._on_state) for s in sources]
@@ -249,6 +246,15 @@ class CaptureService:
     def wait(self, duration_s: float | None = None) -> None:
         """Block until `stop()` (or a signal) or until `duration_s` has passed."""
         self._stop.wait(duration_s)
+
+    def _undo_start(self) -> None:
+        """What start() opened before a later step failed (nothing runs yet)."""
+        for part in (self.ros2, self.denoise_supervisor, self.denoise, self.recorder, self.publisher):  # fmt: skip
+            if part is not None:
+                part.close()
+        self.ros2 = self.denoise_supervisor = self.denoise = self.recorder = self.publisher = None
+        self.session.close()
+        self._close_viewer()
 
     def stop(self) -> None:
         """Ask the service to stop; `close()` does the work. Signal-handler safe."""
@@ -368,9 +374,7 @@ class CaptureService:
     def _shm_pool_bytes(self) -> int | None:
         """The publishers' shared-memory pool: none when the effective Zenoh config turns
         shared memory off (a config file may)."""
-        enabled = json.loads(
-            self._zenoh_conf.get_json("transport/shared_memory/enabled") or "false"
-        )
+        enabled = config_value(self._zenoh_conf, "transport/shared_memory/enabled")
         return self.config.zenoh.shm_pool_mb << 20 if enabled else None
 
     def _denoiser_status(self) -> dict[str, Any]:
@@ -383,22 +387,14 @@ class CaptureService:
     def _worker_endpoint(self) -> str:
         """Where an isolated denoise worker connects: the service's first listen endpoint
         (on this host, so through loopback), else the router the service connects to."""
-        from capture_service.errors import ConfigError
-
-        def endpoints(key: str) -> list[str]:
-            value = json.loads(self._zenoh_conf.get_json(key) or "null")
-            if isinstance(value, dict):  # per-mode endpoints
-                value = value.get(self.config.zenoh.mode) or []
-            return [str(v) for v in value or []]
-
-        for ep in endpoints("listen/endpoints"):
+        for ep in endpoints(self._zenoh_conf, "listen"):
             proto, _, rest = ep.partition("/")
             host, _, port = rest.rpartition(":")
             if proto in ("tcp", "udp", "tls", "quic") and port not in ("", "0"):
                 if host in ("0.0.0.0", "[::]", ""):
                     host = "127.0.0.1"
                 return f"{proto}/{host}:{port}"
-        connect = endpoints("connect/endpoints")
+        connect = endpoints(self._zenoh_conf, "connect")
         if connect:
             return connect[0]
         raise ConfigError(
@@ -493,18 +489,13 @@ class CaptureService:
         if cam is None:
             return f"from a camera the config does not name ({frame.camera!r})"
         want = (cam.height, cam.width)
-        for name, img, dtype in (("depth", frame.depth, np.uint16), ("ir", frame.ir, np.uint8)):
+        images = [("depth", frame.depth, np.uint16), ("ir", frame.ir, np.uint8)]
+        if frame.truth is not None:
+            images.append(("truth", frame.truth, np.uint16))
+        for name, img, dtype in images:
             if not isinstance(img, np.ndarray) or img.dtype != dtype or img.shape != want:
-                got = (
-                    f"{img.dtype} {img.shape}"
-                    if isinstance(img, np.ndarray)
-                    else type(img).__name__
-                )
+                got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__  # fmt: skip
                 return f"{name} is {got}, the camera's mode is {np.dtype(dtype)} {want}"
-        if frame.truth is not None and (
-            frame.truth.dtype != np.uint16 or frame.truth.shape != want
-        ):
-            return f"truth is {frame.truth.dtype} {frame.truth.shape}, the camera's mode is uint16 {want}"
         return None
 
     def _check_sync(self) -> None:

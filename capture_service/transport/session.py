@@ -9,6 +9,7 @@ import re
 import socket
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -70,20 +71,41 @@ def build_config(
 _LOOPBACK_HOSTS = ("127.", "[::1]", "localhost")
 
 
+def config_value(conf: zenoh.Config, key: str) -> Any:
+    """A value of an effective Zenoh config as plain data; None when unset, or a key this
+    Zenoh version does not know."""
+    try:
+        return json.loads(conf.get_json(key) or "null")
+    except Exception:
+        return None
+
+
+def endpoints(conf: zenoh.Config, kind: str) -> list[str]:
+    """The `listen` or `connect` endpoints the config's session uses: Zenoh's defaults give
+    one list per mode, of which the session's own mode counts."""
+    value = config_value(conf, f"{kind}/endpoints")
+    if isinstance(value, dict):
+        value = value.get(config_value(conf, "mode") or "peer") or []
+    return [str(ep) for ep in value or []]
+
+
+def _port_in_use(endpoint: str) -> ConfigError:
+    return ConfigError(
+        f"cannot listen on {endpoint}: the port is in use (is a capture service "
+        "already running?); stop that process or pick another --listen endpoint"
+    )
+
+
 def exposure_warnings(conf: zenoh.Config) -> list[str]:
     """What in an effective Zenoh config reaches beyond this host: listeners on other
     interfaces, and multicast scouting. A hand-written Zenoh config file can bring either."""
     warnings = []
-    listen = json.loads(conf.get_json("listen/endpoints") or "null")
-    if isinstance(listen, dict):  # per-mode endpoints (Zenoh's defaults): those of this mode
-        mode = json.loads(conf.get_json("mode") or '"peer"') or "peer"
-        listen = listen.get(mode) or []
     # an empty list listens nowhere (measured with Zenoh 1.x: no socket); nothing to warn of
-    for ep in listen or []:
-        host = str(ep).split("/", 1)[-1].rsplit(":", 1)[0]
+    for ep in endpoints(conf, "listen"):
+        host = ep.split("/", 1)[-1].rsplit(":", 1)[0]
         if not host.startswith(_LOOPBACK_HOSTS):
             warnings.append(f"listening on {ep}: reachable from other hosts")
-    multicast = json.loads(conf.get_json("scouting/multicast/enabled") or "null")
+    multicast = config_value(conf, "scouting/multicast/enabled")
     if multicast is not False:
         warnings.append("multicast scouting is on: the service announces itself on the network")
     return warnings
@@ -113,12 +135,8 @@ def check_listen_ports(conf: zenoh.Config) -> None:
     """Fail at once on a TCP listen port another program holds, before the seconds of
     loading a model and preparing cameras (Zenoh would refuse it only when the session opens).
     """
-    listen = json.loads(conf.get_json("listen/endpoints") or "null")
-    if isinstance(listen, dict):
-        mode = json.loads(conf.get_json("mode") or '"peer"') or "peer"
-        listen = listen.get(mode) or []
-    for ep in listen or []:
-        proto, _, rest = str(ep).partition("/")
+    for ep in endpoints(conf, "listen"):
+        proto, _, rest = ep.partition("/")
         host, _, port = rest.split("#", 1)[0].rpartition(":")
         if proto != "tcp" or not port.isdigit() or int(port) == 0:
             continue
@@ -129,19 +147,13 @@ def check_listen_ports(conf: zenoh.Config) -> None:
                 probe.bind((host, int(port)))
             except OSError as exc:
                 if exc.errno == errno.EADDRINUSE:
-                    raise ConfigError(
-                        f"cannot listen on {ep}: the port is in use (is a capture service "
-                        "already running?); stop that process or pick another --listen endpoint"
-                    ) from None
+                    raise _port_in_use(ep) from None
                 # anything else (an address not on this host, ...): Zenoh's own message
 
 
 def _has_identity(conf: zenoh.Config, endpoints: list[str]) -> bool:
     """Whether the session presents credentials: a user name, or TLS to the endpoints."""
-    try:
-        user = json.loads(conf.get_json("transport/auth/usrpwd/user") or "null")
-    except Exception:  # a key this Zenoh does not know
-        user = None
+    user = config_value(conf, "transport/auth/usrpwd/user")
     return bool(user) or any(ep.startswith(("tls/", "quic/")) for ep in endpoints)
 
 
@@ -154,10 +166,7 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         msg = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", " ".join(str(exc).split()))
         busy = re.search(r"bound to (\S+?):? \[", msg)
         if busy and ("Address already in use" in msg or "AddrInUse" in msg):
-            raise ConfigError(
-                f"cannot listen on {busy.group(1)}: the port is in use (is a capture service "
-                "already running?); stop that process or pick another --listen endpoint"
-            ) from None
+            raise _port_in_use(busy.group(1)) from None
         unreachable = re.search(r"Unable to connect to any of \[(.*)\]", msg)
         if unreachable:
             found = re.findall(r"(?:tcp|udp|tls|quic|ws|unixsock-stream)/[^\s\])]+", unreachable.group(1))  # fmt: skip
