@@ -105,7 +105,7 @@ def test_a_looped_replay_goes_on_with_rising_ids_times_and_counters(recording: P
     conductor = ReplayConductor(recording, CAMERAS, speed=0, loop=True)
     taken: list[list] = []
     try:
-        conductor.attach()
+        conductor.start()
         for _ in range(2 * len(ids) + 3):  # two passes and the start of a third
             taken.append([conductor.take(cam, 10.0) for cam in CAMERAS])
     finally:
@@ -134,7 +134,7 @@ def test_the_replay_keeps_the_recorded_pace(recording: Path):
     start = time.monotonic()
     count = 0
     try:
-        conductor.attach()
+        conductor.start()
         with pytest.raises(Exception, match="played to its end"):
             while True:
                 conductor.take("cam0", 10.0)

@@ -51,7 +51,13 @@ from capture_service.recording.dataset import (
     read_repository,
     repository_matrix,
 )
-from capture_service.recording.format import _PNG_PARAMS, _fsync_dir, _now_iso, _write_atomic
+from capture_service.recording.format import (
+    _PNG_PARAMS,
+    _fsync_dir,
+    _now_iso,
+    _write_atomic,
+    lock_exclusive,
+)
 
 # two encoders and two decoders keep a core each busy; more only queue for the disk
 DEFAULT_WORKERS = 4
@@ -221,18 +227,11 @@ def _exclusive(out: Path) -> Iterator[None]:
             f"cannot write to {out}: {exc.strerror or exc}; choose a folder you can write to"
         ) from None
     try:
-        try:
-            import fcntl
-        except ImportError:  # not POSIX: one export at a time is the operator's job
-            pass
-        else:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                raise ExportError(
-                    f"{out}: another export is writing into it; wait for it to finish, or "
-                    "export into another folder"
-                ) from None
+        if not lock_exclusive(fd):
+            raise ExportError(
+                f"{out}: another export is writing into it; wait for it to finish, or export "
+                "into another folder"
+            )
         yield
     finally:
         os.close(fd)  # releases the lock

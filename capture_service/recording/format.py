@@ -167,6 +167,21 @@ def _read_session(folder: Path) -> dict[str, Any]:
     return session
 
 
+def lock_exclusive(fd: int) -> bool:
+    """Take an exclusive lock on `fd` without waiting (released when it is closed); False
+    when another process holds it. Not on POSIX there is no lock: one writer per folder is
+    then the operator's job."""
+    try:
+        import fcntl
+    except ImportError:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
 class RecordingWriter:
     """Appends synchronised sets to a recording folder; a folder holding a recording is resumed."""
 
@@ -235,17 +250,11 @@ class RecordingWriter:
         _fsync_dir(self.folder)
 
     def _lock(self, fd: int) -> None:
-        try:
-            import fcntl
-        except ImportError:  # not on POSIX: no lock, one writer per folder is the operator's job
-            return
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        if not lock_exclusive(fd):
             raise RecordingError(
                 f"{self.folder}: another writer is recording into it; stop it or record into "
                 "another folder"
-            ) from None
+            )
 
     def _new_segment(
         self, session: dict[str, Any], calibration_yaml: str | None

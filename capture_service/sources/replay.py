@@ -107,22 +107,16 @@ class ReplayConductor:
         self._taken = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._users = 0
         self._lock = threading.Lock()
         self.error: str | None = None
 
-    # --- life cycle: the thread runs while any camera is connected --------------------------
+    # --- life cycle: started by the first camera that connects, stopped by close() ---------
 
-    def attach(self) -> None:
+    def start(self) -> None:
         with self._lock:
-            self._users += 1
             if self._thread is None:
                 self._thread = threading.Thread(target=self._run, name="replay", daemon=True)
                 self._thread.start()
-
-    def detach(self) -> None:
-        with self._lock:
-            self._users -= 1
 
     def close(self) -> None:
         self._stop.set()
@@ -264,21 +258,16 @@ class ReplayCamera(CameraSource):
         self.conductor = conductor
         self.frame_timeout_s = frame_timeout_s
         self.info = conductor.infos[name]
-        self._connected = False
 
     def connect(self) -> CameraInfo:
-        if not self._connected:
-            self._connected = True
-            self.conductor.attach()
+        self.conductor.start()  # the first camera starts it; a reconnect goes on where it was
         return self.info
 
     def read(self, timeout_s: float) -> Frame:
         return self.conductor.take(self.name, timeout_s)
 
     def disconnect(self) -> None:
-        if self._connected:
-            self._connected = False
-            self.conductor.detach()
+        """Nothing to release: the recording plays on until close()."""
 
     def close(self) -> None:
         self.conductor.close()
