@@ -28,6 +28,16 @@ def _ms(value: Any) -> float | None:
     return None if value is None else float(value) / 1000.0
 
 
+def _rig_counters(
+    group: str, doc: dict[str, Any], rig: str, rows: tuple[tuple[str, str, str], ...]
+) -> Iterator[Metric]:
+    """One counter per (status key, metric name, help) row: `capture_<group>_<name>_total`."""
+    for key, name, text in rows:
+        family = CounterMetricFamily(f"{PREFIX}_{group}_{name}", text, labels=["rig"])
+        family.add_metric([rig], float(doc.get(key, 0)))
+        yield family
+
+
 class StatusCollector(Collector):
     """Turns one status dict (the contract's status JSON) into metric families."""
 
@@ -96,15 +106,12 @@ class StatusCollector(Collector):
         rate = GaugeMetricFamily(f"{PREFIX}_sets_per_second", "Synchronised sets published per second.", labels=["rig"])  # fmt: skip
         rate.add_metric([rig], float(sets.get("rate", 0.0)))
         yield rate
-        for key, text in (
-            ("published", "Synchronised sets published."),
-            ("complete", "Sets with every camera."),
-            ("partial", "Sets missing a camera."),
-            ("dropped", "Sets dropped before publication (the publisher fell behind)."),
-        ):
-            family = CounterMetricFamily(f"{PREFIX}_sets_{key}", text, labels=["rig"])
-            family.add_metric([rig], float(sets.get(key, 0)))
-            yield family
+        yield from _rig_counters("sets", sets, rig, (
+            ("published", "published", "Synchronised sets published."),
+            ("complete", "complete", "Sets with every camera."),
+            ("partial", "partial", "Sets missing a camera."),
+            ("dropped", "dropped", "Sets dropped before publication (the publisher fell behind)."),
+        ))  # fmt: skip
         skew = GaugeMetricFamily(
             f"{PREFIX}_sync_skew_seconds",
             "Spread of a set's aligned capture times over recent sets (quantile 0.5, and 1 = max).",
@@ -123,15 +130,12 @@ class StatusCollector(Collector):
         yield enabled
         if not den.get("enabled"):
             return
-        for key, name, text in (
+        yield from _rig_counters("denoiser", den, rig, (
             ("sets_done", "sets_denoised", "Sets denoised."),
             ("frames_done", "frames_denoised", "Depth frames denoised."),
             ("skipped", "sets_skipped", "Sets not denoised because a newer one was waiting."),
             ("errors", "errors", "Denoising failures."),
-        ):
-            family = CounterMetricFamily(f"{PREFIX}_denoiser_{name}", text, labels=["rig"])
-            family.add_metric([rig], float(den.get(key, 0)))
-            yield family
+        ))  # fmt: skip
         latency = GaugeMetricFamily(
             f"{PREFIX}_denoiser_latency_seconds",
             "Inference time of one set, by quantile.",
@@ -149,14 +153,11 @@ class StatusCollector(Collector):
         for name in _RECORDER_STATES:
             state.add_metric([rig, name], 1.0 if name == current else 0.0)
         yield state
-        for key, name, text in (
+        yield from _rig_counters("recorder", rec, rig, (
             ("sets_written", "sets_written", "Sets written to the recording."),
             ("sets_dropped", "sets_dropped", "Sets dropped because the disk fell behind."),
             ("bytes", "written_bytes", "Bytes written to the recording."),
-        ):
-            family = CounterMetricFamily(f"{PREFIX}_recorder_{name}", text, labels=["rig"])
-            family.add_metric([rig], float(rec.get(key, 0)))
-            yield family
+        ))  # fmt: skip
         if rec.get("free_bytes") is not None:
             free = GaugeMetricFamily(f"{PREFIX}_recorder_disk_free_bytes", "Free space where the recording goes.", labels=["rig"])  # fmt: skip
             free.add_metric([rig], float(rec["free_bytes"]))
