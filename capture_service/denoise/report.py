@@ -405,7 +405,8 @@ def _depth_range(raw: U16) -> tuple[float, float]:
 
 def _depth_colour(depth: U16, lo: float, hi: float) -> U8:
     scaled = np.clip((depth.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255)
-    img = cv2.applyColorMap(scaled.astype(np.uint8), cv2.COLORMAP_TURBO)
+    # opencv's stubs (5.x) type the result as any integer or float array
+    img = np.asarray(cv2.applyColorMap(scaled.astype(np.uint8), cv2.COLORMAP_TURBO), np.uint8)
     img[depth == 0] = 0
     return img
 
