@@ -17,7 +17,17 @@ import pytest
 # see docs/viewer.md): tests and the services and viewers they start never send any.
 os.environ.setdefault("CI", "1")
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# small real inputs that ship with the tests (tests/data/README.md: what, where from, licence)
+TEST_DATA = Path(__file__).resolve().parent / "data"
+
+
+def data_file(relative: str) -> Path:
+    """A file of tests/data; the calling test (or fixture) skips, naming it, where it is not
+    there (a copy of the tests without their data)."""
+    path = TEST_DATA / relative
+    if not path.is_file():
+        pytest.skip(f"{path} is not there (tests/data/README.md lists the files the tests read)")
+    return path
 
 
 def free_port() -> int:

@@ -11,7 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
-from conftest import SHARED_DATA  # noqa: E402
+from conftest import data_file  # noqa: E402
 
 from capture_service.training.network import (  # noqa: E402
     DenoiserNet,
@@ -21,7 +21,7 @@ from capture_service.training.network import (  # noqa: E402
     partial_conv2d,
 )
 
-REAL_FRAME = SHARED_DATA / "d415_real" / "0_M11_depth_0.png"
+REAL_FRAME = "d415_real/0_M11_depth_0.png"
 
 
 def naive_partial_conv(x, mask, weight, stride, padding):
@@ -122,7 +122,7 @@ def export(net, path: Path) -> None:
 
 
 def real_frame() -> tuple[np.ndarray, np.ndarray]:
-    mm = cv2.imread(str(REAL_FRAME), cv2.IMREAD_UNCHANGED)
+    mm = cv2.imread(str(data_file(REAL_FRAME)), cv2.IMREAD_UNCHANGED)
     assert mm is not None and mm.dtype == np.uint16 and mm.shape == (360, 640)
     depth = (mm.astype(np.float32) / 1000.0)[None, None]
     return depth, (depth > 0).astype(np.float32)

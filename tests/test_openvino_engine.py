@@ -9,7 +9,7 @@ import threading
 import cv2
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
+from conftest import data_file
 
 openvino = pytest.importorskip("openvino")
 
@@ -23,7 +23,7 @@ from capture_service.denoise.openvino_engine import (  # noqa: E402
 from capture_service.denoise.runtime import Denoiser  # noqa: E402
 from capture_service.errors import ModelError  # noqa: E402
 
-REAL_FRAME = SHARED_DATA / "d415_real" / "0_M11_depth_0.png"
+REAL_FRAME = "d415_real/0_M11_depth_0.png"
 HAS_BF16 = "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
 
 
@@ -45,7 +45,7 @@ def sparse_depth(shape, seed=0):
 
 
 def real_frame_m():
-    mm = cv2.imread(str(REAL_FRAME), cv2.IMREAD_UNCHANGED)
+    mm = cv2.imread(str(data_file(REAL_FRAME)), cv2.IMREAD_UNCHANGED)
     assert mm is not None and mm.dtype == np.uint16
     return mm.astype(np.float32) / 1000.0
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
+from conftest import data_file
 
 from capture_service.denoise import quality as q
 from capture_service.denoise.baselines import BilateralDenoiser
@@ -25,8 +25,8 @@ from capture_service.denoise.report import (
 from capture_service.denoise.tuning import EdgeAwareMeanDenoiser, grid_points, tune
 from capture_service.frames import Intrinsics
 
-REAL_DIR = SHARED_DATA / "d415_real"
-REAL_FRAME = REAL_DIR / "0_M11_depth_0.png"
+REAL_FRAME = "d415_real/0_M11_depth_0.png"
+REPOSITORY = "d415_real/device_repository.json"
 H, W = 96, 128
 K = Intrinsics(width=W, height=H, fx=120.0, fy=120.0, cx=(W - 1) / 2, cy=(H - 1) / 2)
 
@@ -199,9 +199,7 @@ def test_plane_fit_residual_of_a_noisy_plane_is_its_sigma_and_lower_when_smoothe
 
 
 def test_d415_intrinsics_from_the_device_repository():
-    repo = REAL_DIR / "device_repository.json"
-    if not repo.exists():
-        pytest.skip(f"{repo} is not there (shared data not installed)")
+    repo = data_file(REPOSITORY)
     k = q.d415_intrinsics(repo.read_text(), "M11", 640, 360)
     assert (k.width, k.height) == (640, 360)
     assert k.fx == pytest.approx(963.8802490234375 / 2)
@@ -211,11 +209,9 @@ def test_d415_intrinsics_from_the_device_repository():
 
 
 def test_real_frame_checks_on_the_real_d415_frame():
-    if not REAL_FRAME.exists():
-        pytest.skip(f"{REAL_FRAME} is not there (shared data not installed)")
-    raw = cv2.imread(str(REAL_FRAME), cv2.IMREAD_UNCHANGED)
+    raw = cv2.imread(str(data_file(REAL_FRAME)), cv2.IMREAD_UNCHANGED)
     assert raw.shape == (360, 640) and raw.dtype == np.uint16
-    k = q.d415_intrinsics((REAL_DIR / "device_repository.json").read_text(), "M11", 640, 360)
+    k = q.d415_intrinsics(data_file(REPOSITORY).read_text(), "M11", 640, 360)
     est = EdgeAwareMeanDenoiser().denoise(raw, 0.001)
     r = q.real_frame_checks(est, raw, k)
     p = r["plane_fit"]
