@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import logging
+import os
 import re
 import socket
 from collections.abc import Sequence
@@ -132,7 +133,7 @@ def _insert(conf: zenoh.Config, key: str, value: object) -> None:
 
 
 def check_listen_ports(conf: zenoh.Config) -> None:
-    """Fail at once on a TCP listen port another program holds, before the seconds of
+    """Fail at once on a TCP listen port another program listens on, before the seconds of
     loading a model and preparing cameras (Zenoh would refuse it only when the session opens).
     """
     for ep in endpoints(conf, "listen"):
@@ -140,15 +141,29 @@ def check_listen_ports(conf: zenoh.Config) -> None:
         host, _, port = rest.split("#", 1)[0].rpartition(":")
         if proto != "tcp" or not port.isdigit() or int(port) == 0:
             continue
-        host = host.strip("[]")
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        with socket.socket(family, socket.SOCK_STREAM) as probe:
-            try:
-                probe.bind((host, int(port)))
-            except OSError as exc:
-                if exc.errno == errno.EADDRINUSE:
-                    raise _port_in_use(ep) from None
-                # anything else (an address not on this host, ...): Zenoh's own message
+        if port_listened_on(host.strip("[]"), int(port)):
+            raise _port_in_use(ep)
+
+
+def port_listened_on(host: str, port: int) -> bool:
+    """Whether a socket listens on TCP `host:port`, so that a listener of ours would be refused.
+
+    The probe binds with SO_REUSEADDR, as Zenoh's own listener does: the connections a previous
+    run closed stay in TIME_WAIT on the port for up to a minute, and a plain bind is refused
+    through them although nothing listens, where Zenoh's bind is not (a restart right after a
+    stop). On Linux such a bind is still refused while a listener holds the port, also one on
+    the wildcard address. Not on Windows, where SO_REUSEADDR would take over a listener's port.
+    Any other failure (an address not on this host, ...) is left to Zenoh's own message.
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        if os.name == "posix":
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False
 
 
 def _has_identity(conf: zenoh.Config, endpoints: list[str]) -> bool:
