@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from test_export_ddd import CAMERAS, SCALES, frameset, record, rig, session, stream_intrinsics
 
-from capture_service.recording import dataset as dataset_module
 from capture_service.recording.dataset import DatasetError, MultiViewDataset, depth_to_mm
+from capture_service.recording.device_repository import repository_matrix
 from capture_service.recording.export_ddd import export_ddd
 from capture_service.recording.format import RecordingError, RecordingWriter
 from capture_service.sources.mock.worlds import WorldSet
@@ -168,7 +168,7 @@ def test_depth_in_millimetres_whatever_the_scale() -> None:
     assert np.array_equal(depth_to_mm(z, 0.001), z)
     assert depth_to_mm(z, 0.0001).tolist() == [[0, 0, 0, 1, 2, 6554]]
     assert depth_to_mm(z, 0.002).tolist() == [[0, 2, 8, 10, 30, 65535]]  # clipped
-    assert dataset_module.repository_matrix(stream_intrinsics(rig(), "cam0", 640, 360))[0] == (
+    assert repository_matrix(stream_intrinsics(rig(), "cam0", 640, 360))[0] == (
         pytest.approx(rig()["cameras"]["cam0"]["intrinsics"]["fx"])
     )
 

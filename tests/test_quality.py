@@ -203,7 +203,7 @@ def test_d415_intrinsics_from_the_device_repository():
     k = q.d415_intrinsics(repo.read_text(), "M11", 640, 360)
     assert (k.width, k.height) == (640, 360)
     assert k.fx == pytest.approx(963.8802490234375 / 2)
-    assert k.cx == pytest.approx((630.327880859375 + 0.5) / 2 - 0.5)
+    assert k.cx == pytest.approx(630.327880859375 / 2)  # the paper's loader: plain halving
     with pytest.raises(KeyError):
         q.d415_intrinsics(repo.read_text(), "nope", 640, 360)
 

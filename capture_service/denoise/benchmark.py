@@ -25,7 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from capture_service.denoise.quality import EvalFrame, d415_intrinsics
+from capture_service.denoise.quality import EvalFrame
 from capture_service.denoise.report import (
     RAW,
     FigureFrame,
@@ -40,6 +40,8 @@ from capture_service.denoise.stage import DepthDenoiser
 from capture_service.denoise.tuning import DEFAULT_GRIDS, tune_defaults
 from capture_service.errors import UserError
 from capture_service.frames import Intrinsics
+from capture_service.recording.device_repository import FILENAME as REPOSITORY
+from capture_service.recording.device_repository import read_repository, repository_intrinsics
 from capture_service.sources.mock.worlds import HELD_OUT_FAMILIES, HELD_OUT_NOISE, WorldRenderer
 
 log = logging.getLogger(__name__)
@@ -104,18 +106,24 @@ def held_out_frames(
 
 def read_real_frame(path: Path) -> tuple[np.ndarray, Intrinsics]:
     """A real D415 depth PNG (uint16 mm) and its intrinsics, from the `device_repository.json`
-    beside it (the device is the file name's second part: `<id>_<device>_depth_<n>.png`)."""
+    beside it (the device is the file name's second part: `<id>_<device>_depth_<n>.png`), as
+    the paper's loader computes them."""
     depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if depth is None or depth.dtype != np.uint16 or depth.ndim != 2:
         raise UserError(f"{path}: not a 16-bit single-channel depth PNG")
-    repo = path.parent / "device_repository.json"
+    repo = path.parent / REPOSITORY
     match = re.match(r"[^_]+_([^_]+)_", path.name)
     if not repo.is_file() or match is None:
-        raise UserError(
-            f"{path}: needs device_repository.json beside it and a name <id>_<device>_..."
-        )
-    k = d415_intrinsics(repo.read_text(), match.group(1), depth.shape[1], depth.shape[0])
-    return depth, k
+        raise UserError(f"{path}: needs {REPOSITORY} beside it and a name <id>_<device>_...")
+    height, width = depth.shape
+    if width * 9 != height * 16:
+        # the repository's matrices are of the 1280x720 mode; a 4:3 mode crops the view
+        raise UserError(f"{path}: {width}x{height}, where a D415 frame of a 16:9 mode is needed")
+    device = match.group(1)
+    repository = read_repository(repo)
+    if device not in repository:
+        raise UserError(f"{path}: device {device!r} is not in {repo}; add it, or rename the file")
+    return depth, repository_intrinsics(repository, device, width, height)
 
 
 def _combined(groups: list[dict[str, Any]], name: str) -> dict[str, float]:

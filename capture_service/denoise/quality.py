@@ -14,7 +14,6 @@ Depth is uint16 millimetres throughout (0 = no measurement; for the truth, 0 = u
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -24,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from capture_service.frames import Intrinsics, check_z16
+from capture_service.recording.device_repository import parse_repository, repository_intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -492,28 +492,7 @@ def _median(values: list[float]) -> float | None:
 def d415_intrinsics(
     repository_json: str | list[dict[str, Any]], device: str, width: int, height: int
 ) -> Intrinsics:
-    """A D415's factory depth intrinsics from a device-repository JSON (a list of devices with
-    "Device" and "Depth Intrinsics": [{"WxH": 3x3 matrix, row-major}]), at `width` x `height`.
-
-    The entry of the same aspect ratio that is at least as large is scaled down with
-    `Intrinsics.scaled` (pixel-centre convention: 1280x720 -> 640x360 halves fx, fy and
-    maps c to (c + 0.5) / 2 - 0.5, a quarter pixel from plain halving).
-    """
-    entries = json.loads(repository_json) if isinstance(repository_json, str) else repository_json
-    entry = next((e for e in entries if e.get("Device") == device), None)
-    if entry is None:
-        raise KeyError(f"device {device!r} is not in the repository")
-    best: Intrinsics | None = None
-    for item in entry["Depth Intrinsics"]:
-        for size, m in item.items():
-            w, h = (int(s) for s in size.split("x"))
-            if w * height != h * width or w < width:
-                continue
-            cand = Intrinsics(width=w, height=h, fx=m[0], fy=m[4], cx=m[2], cy=m[5])
-            if best is None or w < best.width:
-                best = cand
-    if best is None:
-        raise KeyError(
-            f"device {device!r} has no depth intrinsics of the aspect of {width}x{height}"
-        )
-    return best.scaled(width, height)
+    """A D415's factory depth intrinsics from a device-repository JSON (its text, or the list it
+    holds) at `width` x `height`, as the paper's loader computes them: its 1280x720 matrix
+    divided plainly (`recording/device_repository.py`). KeyError for an unknown device."""
+    return repository_intrinsics(parse_repository(repository_json), device, width, height)

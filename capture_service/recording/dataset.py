@@ -29,6 +29,12 @@ import yaml
 
 from capture_service.errors import UserError
 from capture_service.frames import Intrinsics
+from capture_service.recording.device_repository import FILENAME as REPOSITORY
+from capture_service.recording.device_repository import (
+    RepositoryError,
+    read_repository,
+    repository_intrinsics,
+)
 from capture_service.recording.format import (
     CALIBRATION,
     SEGMENT,
@@ -45,17 +51,12 @@ U8 = npt.NDArray[np.uint8]
 
 Layout = Literal["recording", "ddd"]
 
-# the paper's layout (the contract's "Export to the paper's training layout")
-REPOSITORY = "device_repository.json"
+# the paper's layout (the contract's "Export to the paper's training layout"): REPOSITORY, and
 DATA = "Data"
 # where export_ddd writes the images until every set is there (the loader skips such a folder)
 DATA_PARTIAL = DATA + ".partial"
 CALIBRATION_DIR = "Calibration"
 EXTRINSICS_SUFFIX = ".extrinsics"
-# the loader's intrinsics are those of the D415's 1280x720 mode; it divides them by its
-# decimation scale for the images it reads
-REPOSITORY_RESOLUTION = (1280, 720)
-REPOSITORY_KEY = "1280x720"
 # written by export_ddd beside Data/ and Calibration/ (the loader reads neither this nor any other
 # file there): the source, and the camera behind each device name, which cannot hold `_`
 MANIFEST = "export.json"
@@ -81,39 +82,6 @@ def depth_to_mm(z16: U16, depth_scale: float) -> U16:
         return z16.copy()
     mm = np.floor(z16.astype(np.float64) * factor + 0.5)
     return np.clip(mm, 0, 65535).astype(np.uint16)
-
-
-def repository_matrix(intrinsics: Intrinsics) -> list[float]:
-    """The loader's 1280x720 camera matrix (row-major) for images of `intrinsics`' resolution.
-
-    The loader divides fx, fy, cx, cy by its decimation scale, plain division, no half-pixel
-    shift; so these are the image's own values multiplied by 1280/width and 720/height, and the
-    loader, decimating by 2, gets back exactly the intrinsics of a 640x360 recording.
-    """
-    sx = REPOSITORY_RESOLUTION[0] / intrinsics.width
-    sy = REPOSITORY_RESOLUTION[1] / intrinsics.height
-    return [
-        intrinsics.fx * sx, 0.0, intrinsics.cx * sx,
-        0.0, intrinsics.fy * sy, intrinsics.cy * sy,
-        0.0, 0.0, 1.0,
-    ]  # fmt: skip
-
-
-def intrinsics_from_repository(matrix: list[float], width: int, height: int) -> Intrinsics:
-    """The intrinsics of a `width` x `height` image from a repository's 1280x720 matrix.
-
-    The inverse of `repository_matrix`, and what the loader computes for its decimated images.
-    """
-    sx = width / REPOSITORY_RESOLUTION[0]
-    sy = height / REPOSITORY_RESOLUTION[1]
-    return Intrinsics(
-        width=width,
-        height=height,
-        fx=matrix[0] * sx,
-        fy=matrix[4] * sy,
-        cx=matrix[2] * sx,
-        cy=matrix[5] * sy,
-    )
 
 
 def device_names(cameras: list[str]) -> dict[str, str]:
@@ -368,32 +336,6 @@ class RecordingSets:
 # --- the paper's layout -----------------------------------------------------------------------
 
 
-def read_repository(path: Path) -> dict[str, list[float]]:
-    """A device repository's 1280x720 depth intrinsics by device name, as the loader reads it."""
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise DatasetError(
-            f"{path}: cannot be read as JSON ({exc}); restore it, or export again into a new folder"
-        ) from None
-    out: dict[str, list[float]] = {}
-    try:
-        if not isinstance(doc, list):
-            raise TypeError("not a list")
-        for entry in doc:
-            matrix = [float(v) for v in entry["Depth Intrinsics"][0][REPOSITORY_KEY]]
-            if len(matrix) != 9:
-                raise ValueError(f"device {entry['Device']}: {len(matrix)} numbers, not 9")
-            out[str(entry["Device"])] = matrix
-    except (KeyError, IndexError, TypeError, ValueError) as exc:
-        raise DatasetError(
-            f'{path}: not a device repository (a list of objects with "Device" and '
-            f'"Depth Intrinsics": [{{"{REPOSITORY_KEY}": [9 numbers]}}]; {exc}); restore it, '
-            "or export again into a new folder"
-        ) from None
-    return out
-
-
 def read_extrinsics(path: Path) -> F64:
     """A `<device>.extrinsics` file as a 4x4 camera-to-rig pose (rows 1-3 R, row 4 t)."""
     try:
@@ -445,7 +387,10 @@ class DDDSets:
 
     def __init__(self, root: Path, only: Path | None = None) -> None:
         self.root = Path(root)
-        self.repository = read_repository(self.root / REPOSITORY)
+        try:
+            self.repository = read_repository(self.root / REPOSITORY)
+        except RepositoryError as exc:
+            raise DatasetError(f"{exc}; restore it, or export again into a new folder") from None
         if only is not None:
             folders = [Path(only)]
         else:
@@ -559,7 +504,7 @@ class DDDSets:
                     depth=depth,
                     ir=ir,
                     truth=truth,
-                    intrinsics=intrinsics_from_repository(self.repository[device], w, h),
+                    intrinsics=repository_intrinsics(self.repository, device, w, h),
                     T_rig_camera=rec.poses[device].copy(),
                 )
             )

@@ -43,11 +43,14 @@ from capture_service.recording.dataset import (
     EXTRINSICS_SUFFIX,
     MANIFEST,
     MANIFEST_FORMAT,
-    REPOSITORY,
-    REPOSITORY_KEY,
     DatasetError,
     RecordingSets,
     device_names,
+)
+from capture_service.recording.device_repository import FILENAME as REPOSITORY
+from capture_service.recording.device_repository import KEY as REPOSITORY_KEY
+from capture_service.recording.device_repository import (
+    RepositoryError,
     read_repository,
     repository_matrix,
 )
@@ -290,8 +293,8 @@ def _merged_repository(
     if path.exists():
         try:
             existing = read_repository(path)
-        except DatasetError as exc:
-            raise ExportError(str(exc)) from None
+        except RepositoryError as exc:
+            raise ExportError(f"{exc}; restore it, or export again into a new folder") from None
         doc = json.loads(path.read_text(encoding="utf-8"))
         for device, matrix in matrices.items():
             if device in existing and not np.allclose(existing[device], matrix, rtol=0, atol=1e-6):
