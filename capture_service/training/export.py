@@ -25,6 +25,14 @@ FORM_DESCRIPTIONS = {
         "inside the graph, plus a learned correction: gates on the differences to the 24 "
         "neighbours in the filtered image and a residual; the correction starts at zero"
     ),
+    "chain": (
+        "an edge-stopping smoother inside the graph (8 passes of a 3x3 weighted mean in the "
+        "disparity domain, 0.25 px range, over adjacent valid pixels only, so never across an "
+        "invalid gap), plus a learned correction that sees the input, the smoother's output, "
+        "a masked 3x3 median and the distance to the nearest invalid pixel: gates on the "
+        "differences to the 8 neighbours of the smoothed depth, blends towards the input and "
+        "towards the median, and a residual; the correction starts at zero"
+    ),
 }
 
 

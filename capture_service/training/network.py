@@ -21,6 +21,14 @@ crops other sizes).
   the surface beside it, whatever the size of the jump) plus a small residual. Its output
   layer starts at zero too, so an untrained model is the filter: never worse than a good
   classical filter, and the input's precision is kept wherever the correction is small.
+- `chain`: a classical chain runs inside the graph (`classical_chain`: an edge-stopping
+  smoother in the disparity domain that only ever averages adjacent valid pixels, so never
+  across an invalid gap) beside a masked 3x3 median (`masked_median3`, which puts flying
+  pixels back but, applied everywhere, moves true pixels beside depth edges onto the other
+  side). The network sees the input, the chain, the median and how far each pixel is from
+  an invalid one, and outputs gates on the differences to the 8 neighbours of the chain,
+  blends towards the input (detail the smoother flattens) and towards the median (flying
+  pixels), and a residual; all start at zero, so an untrained model is the chain.
 """
 
 from __future__ import annotations
@@ -30,11 +38,17 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 MULTIPLE = 8  # three stride-2 stages
-FORMS = ("direct", "residual", "filtered")
+FORMS = ("direct", "residual", "filtered", "chain")
 RESIDUAL_SCALE = 0.02  # a correction output of 1 moves the depth by 2 % of the mean depth
 FILTER_RADIUS = 2  # the filter's and the gates' 5x5 window
 FILTER_RANGE = 0.02  # the filter's range weight: depth differences relative to the depth
 FILTER_PASSES = 2
+# the chain form's classical base (see `classical_chain`)
+CHAIN_PASSES = 8  # 3x3 edge-stopping passes in the disparity domain
+CHAIN_SIGMA_PX = 0.25  # their range scale, in disparity pixels
+CHAIN_RIM_LEVELS = 3  # distance-to-invalid channels: valid after 1, 2, 3 erosions
+# f · baseline of a D415 at width W: f = W / (2 tan(HFOV / 2)), HFOV 65 deg, baseline 55 mm
+D415_FB_PER_WIDTH = 0.055 / (2 * 0.6371)
 
 
 def partial_conv2d(
@@ -214,6 +228,61 @@ def edge_aware_mean(
     return depth
 
 
+def masked_median3(depth: Tensor, mask: Tensor) -> Tensor:
+    """The median of each valid pixel's valid 3x3 neighbours (the mean of the middle two
+    of an even count): `(N, 1, H, W)` -> `(N, 1, H, W)`, zero where `mask` is. A flying
+    pixel has its surfaces on either side and lands on one of them."""
+    d_n, m_n = neighbours(depth, 1), neighbours(mask, 1)  # (N, 9, H, W)
+    ordered, _ = torch.sort(torch.where(m_n > 0, d_n, torch.full_like(d_n, 1e4)), dim=1)
+    count = m_n.sum(1, keepdim=True)  # (N, 1, H, W), >= 1 at valid pixels
+    low = torch.div(count - 1, 2, rounding_mode="floor").clamp(min=0).long()
+    high = torch.div(count, 2, rounding_mode="floor").clamp(min=0, max=8).long()
+    middle = torch.gather(ordered, 1, low) + torch.gather(ordered, 1, high)
+    return 0.5 * middle * mask
+
+
+def erosions(mask: Tensor, levels: int = CHAIN_RIM_LEVELS) -> Tensor:
+    """`(N, 1, H, W)` -> `(N, levels, H, W)`: channel k is 1 where every pixel within k + 1
+    (Chebyshev) is valid, a distance-to-invalid code; the image border is not invalid."""
+    out, m = [], mask
+    for _ in range(levels):
+        m = -F.max_pool2d(-m, 3, stride=1, padding=1)
+        out.append(m)
+    return torch.cat(out, 1)
+
+
+def disparity_smooth(
+    depth: Tensor, mask: Tensor, fb: Tensor, passes: int = CHAIN_PASSES,
+    sigma_px: float = CHAIN_SIGMA_PX,
+) -> Tensor:  # fmt: skip
+    """`passes` edge-stopping weighted means over each valid pixel's valid 3x3 neighbours,
+    in the disparity domain, where a stereo camera's error is the same everywhere:
+    weight exp(-((disp_j - disp_i) / sigma_px)^2), disp = fb / depth. Only adjacent pixels
+    are averaged, so nothing crosses an invalid gap, however thin. `depth`, `mask`
+    `(N, 1, H, W)` metres; `fb` `(N, 1, 1, 1)` or a scalar tensor, f (px) x baseline (m)."""
+    disp = fb / depth.clamp(min=0.05) * mask  # (N, 1, H, W) pixels
+    m_n = neighbours(mask, 1)  # (N, 9, H, W)
+    inv_sigma = 1.0 / sigma_px
+    for _ in range(passes):
+        d_n = neighbours(disp, 1)
+        weight = m_n * torch.exp(-torch.square((d_n - disp) * inv_sigma))
+        total = weight.sum(1, keepdim=True)
+        disp = (weight * d_n).sum(1, keepdim=True) / total.clamp(min=1e-6) * mask
+    return fb / disp.clamp(min=1e-6) * mask
+
+
+def _fb(depth: Tensor) -> Tensor:
+    """f · baseline of a D415 at the width of `depth` `(N, 1, H, W)`: `(N, 1, 1, 1)`; a
+    tensor, so that an exported graph keeps W dynamic."""
+    return torch.ones_like(depth[:, :, :1, :]).sum(-1, keepdim=True) * D415_FB_PER_WIDTH
+
+
+def classical_chain(depth: Tensor, mask: Tensor) -> Tensor:
+    """The chain form's base: `disparity_smooth` with a D415's f · baseline for the
+    image's width. `(N, 1, H, W)` metres -> `(N, 1, H, W)`, zero where `mask` is."""
+    return disparity_smooth(depth, mask, _fb(depth))
+
+
 def _mean_depth(depth: Tensor, mask: Tensor) -> Tensor:
     """Each image's mean valid depth `(N, 1, 1, 1)`, 1 m for an empty image."""
     count = mask.sum((2, 3), keepdim=True)
@@ -232,7 +301,10 @@ class DenoiserNet(nn.Module):
             raise ValueError(f"unknown network form {form!r} (known: {', '.join(FORMS)})")
         self.form = form
         k = (2 * FILTER_RADIUS + 1) ** 2
-        c_in, c_out = {"direct": (1, 1), "residual": (1, 1), "filtered": (2, k)}[form]
+        c_in, c_out = {
+            "direct": (1, 1), "residual": (1, 1), "filtered": (2, k),
+            "chain": (3 + CHAIN_RIM_LEVELS, 11),
+        }[form]  # fmt: skip
         self.net = PartialUNet(ndf, c_in, c_out)
         if form != "direct":  # start as the identity (residual) or the filter (filtered)
             nn.init.zeros_(self.net.dec1_1.conv.weight)
@@ -249,9 +321,34 @@ class DenoiserNet(nn.Module):
             s = _mean_depth(depth_p, mask_p)  # (N, 1, 1, 1)
             correction = self.net(depth_p / s * mask_p, mask_p)
             out = depth_p + mask_p * s * RESIDUAL_SCALE * correction
-        else:
+        elif self.form == "filtered":
             out = self._filtered(depth_p, mask_p)
+        else:
+            out = self._chain(depth_p, mask_p, _fb(depth))  # the unpadded width's f · b
         return out[..., :h, :w]
+
+    def _chain(self, depth: Tensor, mask: Tensor, fb: Tensor) -> Tensor:
+        fp32 = torch.autocast(device_type=depth.device.type, enabled=False)
+        with fp32:  # the chain and the final sum in float32, as in `_filtered`
+            depth, mask = depth.float(), mask.float()
+            base = disparity_smooth(depth, mask, fb)  # (N, 1, H, W)
+            median = masked_median3(depth, mask)
+            s = _mean_depth(depth, mask)
+            scale = RESIDUAL_SCALE * s
+            x = torch.cat((
+                (base / s - 1.0) * mask, (depth - base) / scale, (median - base) / scale,
+                erosions(mask),
+            ), 1)  # fmt: skip
+        out = self.net(x, mask)  # (N, 11, H, W): 8 gates, 2 blends, a residual
+        with fp32:
+            out = out.float()
+            b_n, m_n = neighbours(base, 1), neighbours(mask, 1)  # (N, 9, H, W)
+            diffs = (b_n - base) * m_n
+            diffs = torch.cat((diffs[:, :4], diffs[:, 5:]), 1)  # without the centre
+            moved = (out[:, :8] * diffs).sum(1, keepdim=True)
+            blends = out[:, 8:9] * (depth - base) + out[:, 9:10] * (median - base)
+            residual = out[:, 10:11] * scale
+            return (base + moved + blends + residual) * mask
 
     def _filtered(self, depth: Tensor, mask: Tensor) -> Tensor:
         # the filter and the final sum stay in float32 under bf16 autocast: bfloat16 keeps

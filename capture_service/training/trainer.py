@@ -26,9 +26,10 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from capture_service.errors import UserError
-from capture_service.sources.mock.worlds import HELD_OUT_FAMILIES, HELD_OUT_NOISE, WorldRenderer
+from capture_service.sources.mock.worlds import VALIDATION_FAMILIES, WorldRenderer
 from capture_service.training.data import Batch, WorldPool, world_batch
 from capture_service.training.export import load_checkpoint
 from capture_service.training.network import DenoiserNet
@@ -39,12 +40,18 @@ CHECKPOINT_FORMAT = "capture-service/denoiser-checkpoint/1"
 DEPTH_CLIP_M = (0.3, 10.0)
 VALIDATION_SEED_BASE = 2_000_000_000  # worlds for the learning curve; never trained on
 MODES = ("supervised", "self-supervised")
+VALIDATION_NOISE = ("d415_random", "d415_high_accuracy")
+# the supervised loss: Huber (quadratic under HUBER_M, so it aims at the RMSE inside surfaces,
+# linear above, so flying pixels do not dominate), with more weight where the issue is
+RIM_WEIGHT = 3.0  # valid pixels touching an invalid one (3x3)
+EDGE_WEIGHT = 2.0  # within 2 px of a true depth edge
+HUBER_M = 0.01
 
 
 @dataclass
 class TrainSettings:
     mode: str = "supervised"
-    form: str = "filtered"
+    form: str = "chain"
     steps: int = 20_000  # the run's total, across resumes
     batch: int = 4
     crop: int = 160  # supervised: square crops of 640x360 views
@@ -107,15 +114,16 @@ class Progress:
 
 
 class Validation:
-    """A fixed set of held-out frames (families and noise settings training never uses):
-    the learning curve's error against truth, and raw's error on the same pixels."""
+    """A fixed set of frames of the validation family (which training never uses, and
+    which is not one of the test families): the learning curve's error against truth, and
+    raw's error on the same pixels."""
 
     def __init__(self, crop: tuple[int, int] = (256, 320)) -> None:
         renderer = WorldRenderer()
         self.frames: list[tuple[str, torch.Tensor, torch.Tensor]] = []
         seed = VALIDATION_SEED_BASE
-        for family in HELD_OUT_FAMILIES:
-            for noise in HELD_OUT_NOISE:
+        for family in VALIDATION_FAMILIES:
+            for noise in VALIDATION_NOISE * 3:
                 world = renderer.sample(family, noise, seed)
                 seed += 1
                 view = world.views[seed % len(world.views)]
@@ -157,11 +165,29 @@ class Validation:
 
 
 def supervised_loss(model: DenoiserNet, b: Batch) -> dict[str, torch.Tensor]:
-    """L1 against the synthetic truth over pixels valid in input and truth."""
-    pred = model(b.depth, b.mask)
+    """Weighted Huber loss against the synthetic truth over pixels valid in input and truth
+    (see `loss_weights`); also the plain L1 for the log."""
+    pred = model(b.depth, b.mask).float()
     valid = b.mask * (b.truth > 0).float()
-    l1 = ((pred.float() - b.truth).abs() * valid).sum() / valid.sum().clamp(min=1.0)
-    return {"total": l1, "l1": l1}
+    weight = loss_weights(b.mask, b.truth) * valid
+    err = pred - b.truth
+    huber = F.huber_loss(pred, b.truth, reduction="none", delta=HUBER_M) / HUBER_M
+    total = (huber * weight).sum() / weight.sum().clamp(min=1.0)
+    l1 = (err.abs() * valid).sum() / valid.sum().clamp(min=1.0)
+    return {"total": total, "l1": l1.detach()}
+
+
+def loss_weights(mask: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """`(B, 1, H, W)`: 1, plus `RIM_WEIGHT` on the hole rim (valid pixels with an invalid
+    3x3 neighbour), plus `EDGE_WEIGHT` within 2 px of a true depth edge (a 3x3 span over 4 %
+    of the depth, as `quality.depth_edges`). There a denoiser must not mix the two sides."""
+    rim = mask * F.max_pool2d(1.0 - mask, 3, stride=1, padding=1)
+    known = (truth > 0).float()
+    z_max = F.max_pool2d(truth, 3, stride=1, padding=1)
+    z_min = -F.max_pool2d(-torch.where(known > 0, truth, torch.full_like(truth, 1e3)), 3, 1, 1)
+    edges = ((z_max - z_min) > 0.04 * z_min).float() * known
+    band = F.max_pool2d(edges, 5, stride=1, padding=2)
+    return 1.0 + RIM_WEIGHT * rim + EDGE_WEIGHT * band
 
 
 def _self_supervised(terms: tuple[str, ...]) -> Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]]:  # fmt: skip

@@ -247,7 +247,11 @@ FAMILIES: dict[str, WorldFn | None] = {
     "mock_room": None,  # the mock rig's own scene (sources/mock/scene.py) at a random time
 }
 TRAIN_FAMILIES = ("clutter_room", "structures")
-HELD_OUT_FAMILIES = ("tabletop", "corridor", "mock_room")
+# design choices (network form, loss, learning rate) are made on the validation family; the
+# test families are for the final figures only
+VALIDATION_FAMILIES = ("mock_room",)
+TEST_FAMILIES = ("tabletop", "corridor")
+HELD_OUT_FAMILIES = TEST_FAMILIES + VALIDATION_FAMILIES
 
 
 # --- noise settings ------------------------------------------------------------------------------
@@ -263,12 +267,14 @@ class Lighting:
 
 def _train_noise(rng: np.random.Generator) -> tuple[Preset, Lighting]:
     """The D415 model with every parameter drawn per sample: a range of noise, not one level."""
+    # the datasheet's 0.08 px sub-pixel RMS is the middle of the range, not its edge; how much
+    # of the error is correlated over matching windows varies as widely between scenes
     preset = Preset(
-        subpixel=rng.uniform(0.04, 0.12),
+        subpixel=rng.uniform(0.03, 0.13),
         contrast_threshold=rng.uniform(5.0, 14.0),
         edge_invalid=rng.uniform(0.3, 0.95),
         confidence_noise=rng.uniform(1.5, 3.5),
-        correlated_share=rng.uniform(0.4, 0.8),
+        correlated_share=rng.uniform(0.1, 0.8),
         edge_span=rng.uniform(0.03, 0.06),
     )
     return preset, Lighting(rng.uniform(0.1, 0.3), rng.uniform(1.0, 2.2))
