@@ -244,7 +244,7 @@ def test_every_form_trains_and_keeps_holes_out(form):
         assert torch.allclose(net(noisy, mask) * mask, net(garbage, mask) * mask, atol=1e-5)
 
 
-@pytest.mark.parametrize("form", ["residual", "filtered"])
+@pytest.mark.parametrize("form", ["residual", "filtered", "chain"])
 def test_the_new_forms_export_and_match_onnxruntime(tmp_path, form):
     torch.manual_seed(1)
     net = DenoiserNet(ndf=4, form=form).eval()
@@ -270,3 +270,95 @@ def test_the_filtered_form_keeps_float32_precision_under_bf16_autocast():
         out = net(noisy, mask)
     assert out.dtype == torch.float32
     assert torch.allclose(out, edge_aware_mean(noisy, mask), atol=1e-5)
+
+
+from capture_service.denoise.baselines import masked_median  # noqa: E402
+from capture_service.training.network import (  # noqa: E402
+    classical_chain,
+    disparity_smooth,
+    erosions,
+    masked_median3,
+)
+
+
+def test_the_chain_form_starts_as_its_classical_chain():
+    _, noisy, mask = sparse_scene()
+    net = DenoiserNet(ndf=4, form="chain").eval()
+    with torch.no_grad():
+        out = net(noisy, mask)
+    assert torch.allclose(out, classical_chain(noisy, mask), atol=1e-6)
+    assert not torch.allclose(out, noisy, atol=1e-3)  # it does smooth
+    assert ((out == 0) == (mask == 0)).all()
+
+
+def test_the_disparity_smoother_never_averages_across_an_invalid_gap():
+    """Two surfaces 2 cm apart (less than the smoother's range at 2 m, so weights alone
+    would mix them) split by a one-pixel invalid column: neither side moves, however many
+    passes."""
+    depth = torch.full((1, 1, 20, 21), 2.0)
+    depth[..., 11:] = 2.02
+    depth[..., 10] = 0.0
+    mask = (depth > 0).float()
+    fb = torch.tensor(0.055 * 0.785 * 21)
+    out = disparity_smooth(depth, mask, fb, passes=50, sigma_px=10.0)
+    assert torch.allclose(out[..., :10], depth[..., :10], atol=1e-6)
+    assert torch.allclose(out[..., 11:], depth[..., 11:], atol=1e-6)
+    # joined, the same smoother does mix them: the gap is what keeps them apart
+    joined = depth.clone()
+    joined[..., 10] = 2.01
+    mixed = disparity_smooth(joined, torch.ones_like(mask), fb, passes=50, sigma_px=10.0)
+    assert (mixed[..., 0, 9] - 2.0).abs() > 1e-3
+
+
+def test_the_disparity_smoother_smooths_more_where_a_stereo_camera_is_noisier():
+    """Its range is in disparity: at 4 m a given depth noise is a quarter of the disparity
+    noise it is at 2 m, so the same depth noise is smoothed there, and left alone nearer."""
+    g = torch.Generator().manual_seed(3)
+    noise = 0.02 * torch.randn((1, 1, 40, 40), generator=g)
+    mask = torch.ones_like(noise)
+    fb = torch.tensor(25.0)
+    near, far = 1.0 + noise, 4.0 + noise
+    gain_near = (disparity_smooth(near, mask, fb) - 1.0).std() / noise.std()
+    gain_far = (disparity_smooth(far, mask, fb) - 4.0).std() / noise.std()
+    assert gain_far < 0.5 < gain_near
+
+
+def test_the_masked_median_matches_the_numpy_baseline_and_ignores_holes():
+    g = torch.Generator().manual_seed(4)
+    depth = 1.0 + torch.rand((1, 1, 30, 40), generator=g)
+    depth[torch.rand(depth.shape, generator=g) < 0.3] = 0
+    mask = (depth > 0).float()
+    ours = masked_median3(depth, mask)[0, 0].numpy()
+    mm = np.rint(depth[0, 0].numpy() * 1000).astype(np.uint16)
+    ref = masked_median(mm, 3).astype(np.float32) / 1000
+    assert np.abs(np.rint(ours * 1000) / 1000 - ref).max() <= 1.5e-3
+    assert ((ours == 0) == (mask[0, 0].numpy() == 0)).all()
+
+
+def test_erosions_code_the_distance_to_the_nearest_invalid_pixel():
+    mask = torch.ones((1, 1, 15, 15))
+    mask[..., 7, 7] = 0
+    e = erosions(mask, levels=3)  # (1, 3, 15, 15)
+    assert e.shape == (1, 3, 15, 15)
+    # the pixel 2 columns from the hole: within 1 and 2 px lies the hole, not within 3
+    assert e[0, :, 7, 9].tolist() == [1.0, 0.0, 0.0]
+    assert e[0, :, 7, 11].tolist() == [1.0, 1.0, 1.0]
+    assert e[0, :, 0, 0].tolist() == [1.0, 1.0, 1.0]  # the border is not a hole
+
+
+def test_the_chain_form_keeps_its_graph_width_dynamic(tmp_path):
+    """f · baseline comes from the input's width inside the graph: an export traced at one
+    size matches torch at others."""
+    torch.manual_seed(2)
+    net = DenoiserNet(ndf=4, form="chain").eval()
+    with torch.no_grad():
+        net.net.dec1_1.conv.weight.normal_(0, 0.05)
+    path = tmp_path / "chain.onnx"
+    export(net, path)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for shape in ((1, 1, 40, 64), (2, 1, 72, 128)):
+        _, noisy, mask = sparse_scene(shape)
+        (out,) = session.run(None, {"depth": noisy.numpy(), "mask": mask.numpy()})
+        with torch.no_grad():
+            ref = net(noisy, mask).numpy()
+        assert np.abs(out - ref).max() < 1e-4

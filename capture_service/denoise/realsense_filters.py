@@ -65,7 +65,7 @@ class RealSenseFilterDenoiser:
         sensor = device.add_sensor("Depth")
         k = rs.intrinsics()
         k.width, k.height = w, h
-        k.fx = k.fy = 0.74 * w  # the filters do not use the lens, but a profile needs one
+        k.fx = k.fy = 0.785 * w  # a D415's 65 degree field of view (the disparity transform uses f)
         k.ppx, k.ppy = w / 2, h / 2
         k.model, k.coeffs = rs.distortion.none, [0.0] * 5
         vs = rs.video_stream()

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from capture_service.denoise.baselines import BilateralDenoiser
+from capture_service.denoise.baselines import BilateralDenoiser, masked_median
 from capture_service.denoise.quality import (
     ErrorAccumulator,
     EvalFrame,
@@ -39,6 +39,7 @@ from capture_service.frames import check_z16
 log = logging.getLogger(__name__)
 
 DEPTH_SCALE_MM = 0.001  # EvalFrame depth is millimetres
+D415_BASELINE_M = 0.055
 Params = dict[str, Any]
 Grid = Mapping[str, Sequence[Any]]
 
@@ -200,6 +201,71 @@ class RealSenseSpatialDenoiser(RealSenseFilterDenoiser):
         chain.spatial.set_option(option.holes_fill, 0.0)
         chain.temporal = _PassThrough()
         return chain
+
+
+class _Steps:
+    """Several SDK processing blocks run one after the other, as one block."""
+
+    def __init__(self, *blocks: Any) -> None:
+        self.blocks = blocks
+
+    def process(self, frame: Any) -> Any:
+        for block in self.blocks:
+            frame = block.process(frame)
+        return frame
+
+
+class RealSenseDisparityChain(RealSenseFilterDenoiser):
+    """librealsense's post-processing as its documentation orders it, hole filling off:
+    depth to disparity, spatial filter, temporal filter (optional), disparity to depth; and
+    optionally a `masked_median` of `median` px before it all (0: none).
+
+    In the disparity domain a stereo camera's error is the same at every depth, so one
+    `delta` fits near and far surfaces; the SDK recommends it for that reason. The software
+    device declares a D415's 55 mm baseline and f = 0.785 W (its 65 degree field of view),
+    which the transform needs. The temporal filter needs a camera's frames in order; with
+    `temporal_alpha` 1 it passes frames through unchanged.
+    """
+
+    temporal = True
+
+    def __init__(
+        self,
+        magnitude: int = 2,
+        spatial_alpha: float = 0.5,
+        spatial_delta: float = 20.0,
+        temporal_alpha: float = 1.0,
+        temporal_delta: float = 20.0,
+        median: int = 0,
+    ) -> None:
+        super().__init__(spatial_alpha, spatial_delta, temporal_alpha, temporal_delta)
+        self.magnitude, self.median = magnitude, median
+        self.temporal = temporal_alpha < 1.0
+        prefix = f"median{median}+" if median else ""
+        self.model_id = (
+            f"{prefix}realsense-disparity-spatial{magnitude}x{spatial_alpha:g}/{spatial_delta:g}"
+            f"-temporal{temporal_alpha:g}/{temporal_delta:g}"
+        )
+
+    def _make_chain(self, shape: tuple[int, int], depth_scale: float) -> _Chain:
+        chain = super()._make_chain(shape, depth_scale)
+        rs, option = self._rs, self._rs.option
+        chain.sensor.add_read_only_option(option.stereo_baseline, 1000 * D415_BASELINE_M)
+        chain.spatial.set_option(option.filter_magnitude, float(self.magnitude))
+        chain.spatial.set_option(option.holes_fill, 0.0)
+        chain.temporal.set_option(option.holes_fill, 0.0)  # persistence off: holes stay
+        chain.spatial = _Steps(rs.disparity_transform(True), chain.spatial)
+        steps = (chain.temporal,) if self.temporal else ()
+        chain.temporal = _Steps(*steps, rs.disparity_transform(False))
+        return chain
+
+    def denoise(
+        self, depth: npt.NDArray[np.uint16], depth_scale: float, camera: str = ""
+    ) -> npt.NDArray[np.uint16]:
+        source = masked_median(depth, self.median) if self.median else depth
+        out = super().denoise(source, depth_scale, camera)
+        out[depth == 0] = 0
+        return out
 
 
 # --- grid search ------------------------------------------------------------------------------
