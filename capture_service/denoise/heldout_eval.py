@@ -22,6 +22,7 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,6 +30,7 @@ import numpy.typing as npt
 
 from capture_service.denoise import heldout_noise
 from capture_service.denoise.baselines import BilateralDenoiser, MedianDenoiser
+from capture_service.denoise.quality import real_frame_checks
 from capture_service.denoise.regions import (
     Flicker,
     RegionScores,
@@ -150,6 +152,34 @@ class Raw:
 
     def denoise(self, depth: U16, depth_scale: float, camera: str = "") -> U16:
         return depth
+
+
+class Then:
+    """One denoiser's output fed to another (a single-frame model, then a temporal filter)."""
+
+    temporal = True
+
+    def __init__(self, first: DepthDenoiser, second: DepthDenoiser) -> None:
+        self.first, self.second = first, second
+        self.model_id = f"{first.model_id}+{second.model_id}"
+        self.providers = [*first.providers, *second.providers]
+
+    def denoise(self, depth: U16, depth_scale: float, camera: str = "") -> U16:
+        return self.second.denoise(self.first.denoise(depth, depth_scale, camera), depth_scale, camera)  # fmt: skip
+
+    def close(self) -> None:
+        for d in (self.first, self.second):
+            close = getattr(d, "close", None)
+            if callable(close):
+                close()
+
+
+def sdk_temporal(alpha: float, delta: float) -> RealSenseDisparityChain:
+    """librealsense's temporal filter alone, in the disparity domain (the spatial filter at
+    alpha 1, magnitude 1: the pixel keeps its own value)."""
+    return RealSenseDisparityChain(
+        magnitude=1, spatial_alpha=1.0, temporal_alpha=alpha, temporal_delta=delta
+    )
 
 
 # --- tuning that widens its grid ----------------------------------------------------------------
@@ -327,9 +357,13 @@ def evaluate(
                 "points": len(t.table), "table": t.table,
             }  # fmt: skip
             kind = "temporal filter" if name in TEMPORAL_BASELINES else "filter"
-            methods[name] = (kind, lambda make=make, p=t.params: make(p))
+            methods[name] = (kind, _bound(make, t.params))
+        temporal = results["tuning"][setting].get("rs-chain", {}).get("params")
         for name, load in models.items():
             methods[name] = ("model", load)
+            if temporal is not None:  # the same model, then the SDK's temporal filter
+                a, d = temporal["temporal_alpha"], temporal["temporal_delta"]
+                methods[f"{name}+sdk-temporal"] = ("model then temporal filter", _then(load, a, d))
         rows: dict[str, Any] = {}
         scores: dict[str, Scores] = {}
         for name, (kind, load) in methods.items():
@@ -376,6 +410,53 @@ def evaluate(
         "date": time.strftime("%Y-%m-%d"),
     }
     return results
+
+
+def real_frames(
+    paths: Sequence[Path],
+    models: Mapping[str, Callable[[], DepthDenoiser]],
+    tuning: Mapping[str, Any],
+    setting: str = "d415_high_accuracy",
+) -> list[dict[str, Any]]:
+    """`quality.real_frame_checks` (plane residuals on flat tiles; holes kept) of raw, the
+    single-frame baselines at their optimum for the D415 `setting`, and `models`, on real
+    D415 frames (which have no truth)."""
+    from capture_service.denoise.benchmark import read_real_frame
+
+    tuned: Mapping[str, Any] = tuning.get(setting) or next(iter(tuning.values()), {})
+    methods: dict[str, Callable[[], DepthDenoiser]] = {"raw": Raw}
+    for name, t in tuned.items():
+        if name not in TEMPORAL_BASELINES:
+            methods[name] = _bound(BASELINES[name][0], t["params"])
+    methods.update(models)
+    out = []
+    for path in paths:
+        depth, k = read_real_frame(path)
+        rows = {}
+        for name, load in methods.items():
+            d = load()
+            try:
+                est = d.denoise(depth, 0.001, path.name)
+            finally:
+                close = getattr(d, "close", None)
+                if callable(close):
+                    close()
+            c = real_frame_checks(est, depth, k)
+            rows[name] = {
+                "plane_rms_mm": c["plane_fit"]["estimate_rms_mm"],
+                "invalid_stays_invalid": c["invalid_stays_invalid"],
+                "valid_kept": c["valid_kept"],
+            }
+        out.append({"frame": path.name, "tuned_for": setting, "methods": rows})
+    return out
+
+
+def _bound(make: Callable[[Params], DepthDenoiser], params: Params) -> Callable[[], DepthDenoiser]:  # fmt: skip
+    return lambda: make(params)
+
+
+def _then(load: Callable[[], DepthDenoiser], alpha: float, delta: float) -> Callable[[], DepthDenoiser]:  # fmt: skip
+    return lambda: Then(load(), sdk_temporal(alpha, delta))
 
 
 def _best_filter(rows: Mapping[str, Any], kinds: Sequence[str] = FILTER_KINDS) -> str | None:
@@ -553,6 +634,12 @@ def markdown(results: Mapping[str, Any]) -> str:
     for setting, s in results["settings"].items():
         lines += [f"## {setting} ({s['views']} views, {s['worlds']} worlds; best filter {s['best_filter']})", ""]  # fmt: skip
         lines += [*table(s["methods"], True), ""]
+    for real in results.get("real", []):
+        lines += [f"## Real D415 frame {real['frame']} (no truth; baselines as tuned for {real['tuned_for']})", ""]  # fmt: skip
+        lines += ["| method | plane RMS on flat tiles (mm) | holes filled | valid kept |", "|---|---|---|---|"]  # fmt: skip
+        for name, r in real["methods"].items():
+            lines.append(f"| {name} | {r['plane_rms_mm']} | {r['invalid_stays_invalid']['violations']} | {r['valid_kept']} |")  # fmt: skip
+        lines.append("")
     lines += ["## Tuned baselines (optimum; where it stands on each axis)", ""]
     lines += ["| setting | baseline | optimum | position | points | RMSE (tuning) |", "|---|---|---|---|---|---|"]  # fmt: skip
     for setting, t in results["tuning"].items():

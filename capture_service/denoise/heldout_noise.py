@@ -115,8 +115,8 @@ def apply(clean_mm: U16, fx: float, setting: str, rng: np.random.Generator) -> t
     sigma = float(rng.uniform(*p.subpixel_px))
     share = float(rng.uniform(*p.smooth_share))
     white = rng.standard_normal((h, w), dtype=np.float32)
-    smooth = cv2.GaussianBlur(rng.standard_normal((h, w), dtype=np.float32), (0, 0), p.smooth_sigma_px)  # fmt: skip
-    smooth /= max(float(smooth.std()), 1e-6)
+    smooth = np.asarray(cv2.GaussianBlur(rng.standard_normal((h, w), dtype=np.float32), (0, 0), p.smooth_sigma_px), np.float32)  # fmt: skip
+    smooth = smooth / np.float32(max(float(smooth.std()), 1e-6))
     noisy = disp + sigma * (np.sqrt(1.0 - share * share) * white + share * smooth)
     noisy = np.round(noisy / p.quantum_px) * p.quantum_px
     valid &= noisy > 0

@@ -114,7 +114,7 @@ class RegionScores:
 
 def paired_ratio_ci(
     a: RegionScores, b: RegionScores, region: str, bootstrap: int = BOOTSTRAP, seed: int = 0
-) -> dict[str, float] | None:
+) -> dict[str, Any] | None:
     """RMSE of `a` over RMSE of `b` in `region` with a paired 95 % bootstrap interval over
     the worlds both scored (the same resampled worlds for both)."""
     worlds = sorted(set(a.sums) & set(b.sums))
