@@ -6,6 +6,7 @@ import argparse
 import importlib
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -281,6 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     denoise.add_argument("--rig", default="*", help="rig name (all rigs)")
     denoise.add_argument("--prefix", default="capture")
     denoise.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    denoise.add_argument(
+        "--wait", nargs="?", type=float, const=math.inf, metavar="S",
+        help="keep trying to reach the service or router for S seconds, or for ever without S "
+        "(30 s, then exit 2: a router that refuses this identity looks like one that is not up)",
+    )  # fmt: skip
     _add_zenoh_flags(denoise, "none")
     denoise.set_defaults(handler=cmd_denoise)
 
@@ -845,9 +851,12 @@ def _live_ir_sets(args: argparse.Namespace) -> tuple[list[dict[str, Any]], str |
 
 def cmd_denoise(args: argparse.Namespace) -> int:
     from capture_service.denoise.runtime import Denoiser
-    from capture_service.denoise.worker import DenoiseWorker
+    from capture_service.denoise.worker import CONNECT_WAIT_S, DenoiseWorker, open_when_reachable
     from capture_service.transport.session import build_config, client_settings
 
+    wait_s = CONNECT_WAIT_S if args.wait is None else args.wait
+    if not wait_s >= 0:
+        raise UserError(f"--wait {args.wait:g}: give the seconds to keep trying (0 or more), or no number to keep trying for ever")  # fmt: skip
     if args.nice > 0:
         os.nice(args.nice)
     denoiser = Denoiser(
@@ -867,7 +876,8 @@ def cmd_denoise(args: argparse.Namespace) -> int:
     if args.parent_pid is not None:
         _stop_with_parent(args.parent_pid, stopped)
     deadline = None if args.duration is None else time.monotonic() + args.duration
-    session = _open_when_reachable(conf, settings.connect, stopped, deadline)
+    give_up = None if math.isinf(wait_s) else wait_s
+    session = open_when_reachable(conf, stopped, deadline, give_up_after_s=give_up)
     if session is None:
         return 0
     worker = DenoiseWorker(session, denoiser, prefix=args.prefix, rig=args.rig)
@@ -890,28 +900,6 @@ def _stop_with_parent(pid: int, stopped: threading.Event) -> None:
                 stopped.set()
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-def _open_when_reachable(
-    conf: Any, connect: list[str], stopped: threading.Event, deadline: float | None
-) -> Any:
-    """A client session, opened once the service is reachable (a client cannot open without
-    it): says once that it waits, retries every second; None if stopped first."""
-    from capture_service.errors import ConfigError
-    from capture_service.transport.session import open_session
-
-    waiting = False
-    while True:
-        try:
-            return open_session(conf)
-        except ConfigError as exc:
-            if "Unable to connect" not in str(exc):
-                raise
-            if not waiting:
-                log.info("waiting for a capture service at %s ...", ", ".join(connect))
-                waiting = True
-        if stopped.wait(1.0) or (deadline is not None and time.monotonic() >= deadline):
-            return None
 
 
 def _train_extra(module: str) -> Any:

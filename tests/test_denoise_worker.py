@@ -1,11 +1,13 @@
 """The stand-alone denoise worker with the shipped model (no torch needed): its output reaches
-subscribers that connect to the service alone, it waits for a service that is not up yet, and
-nothing on the wire stops it."""
+subscribers that connect to the service alone, it waits for a service that is not up yet (for
+a bounded time, or for ever with --wait), and nothing on the wire stops it."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import time
 
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from conftest import endpoint, free_port, wait_until
 
 from capture_service.client import CaptureClient
 from capture_service.denoise import SHIPPED_MODEL
+from capture_service.denoise.worker import CONNECT_WAIT_S
 
 pytestmark = pytest.mark.slow
 
@@ -121,6 +124,48 @@ def test_a_worker_started_first_waits_for_the_service(service_process):
     assert worker.proc.returncode == 0
     assert worker.output.count("waiting for a capture service") == 1
     assert "Traceback" not in worker.output
+
+
+def test_a_worker_gives_up_where_nothing_answers_unless_told_to_wait(service_process):
+    """Zenoh cannot tell a refused identity from a router that is not up: by default the
+    worker stops after CONNECT_WAIT_S of trying with one line naming the endpoint (exit 2);
+    with --wait it keeps trying (the behaviour before)."""
+    ep = endpoint(free_port())  # nothing listens there
+    bounded = service_process("denoise", "--connect", ep)
+    forever = service_process("denoise", "--connect", ep, "--wait")
+    assert wait_until(lambda: "waiting for a capture service" in bounded.output, 60), bounded.output
+    began = time.monotonic()  # the first attempt failed (loading the model came before)
+    assert bounded.wait(CONNECT_WAIT_S + 30) == 2, bounded.output
+    waited = time.monotonic() - began
+    # it gave up after the bound, not before, and not much after it (a loaded machine)
+    assert CONNECT_WAIT_S - 2 <= waited <= CONNECT_WAIT_S + 15, waited
+    out = bounded.output
+    errors = [line for line in out.splitlines() if "error" in line.lower()]
+    assert errors == [
+        f"capture-service: error: Unable to connect to {ep} (tried for {CONNECT_WAIT_S:g} s): "
+        "nothing answers there, or it refused this identity; check that the router runs, and "
+        "the certificate, user and password in the Zenoh config (docs/security.md); `--wait` "
+        "keeps trying"
+    ], out
+    assert "Traceback" not in out and out.count("waiting for a capture service") == 1
+    # --wait: still trying well after the bound, saying so once, no error
+    time.sleep(2)
+    assert forever.proc.poll() is None, forever.output
+    assert forever.output.count("waiting for a capture service") == 1
+    assert "Unable to connect" not in forever.output
+    forever.stop()  # SIGINT while it waits: a clean stop
+    assert forever.proc.returncode == 0, forever.output
+
+
+def test_wait_takes_seconds_or_nothing(service_process):
+    ep = endpoint(free_port())
+    short = service_process("denoise", "--connect", ep, "--wait", "1")
+    assert short.wait(90) == 2
+    assert re.search(rf"Unable to connect to {re.escape(ep)} \(tried for 1 s\)", short.output)
+    negative = service_process("denoise", "--connect", ep, "--wait=-1")
+    assert negative.wait(60) == 2
+    assert "--wait -1: give the seconds to keep trying (0 or more)" in negative.output
+    assert "Traceback" not in short.output + negative.output
 
 
 def test_garbage_on_the_raw_keys_does_not_stop_the_worker(service_process):

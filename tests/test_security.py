@@ -195,6 +195,44 @@ def test_a_certificate_of_another_ca_is_refused(connect: Connect, lab: Path) -> 
             pytest.fail(f"{case}: the session opened")
 
 
+@pytest.mark.slow
+def test_a_denoise_worker_the_router_refuses_stops_with_one_line(router: int, lab: Path, service_process) -> None:  # fmt: skip
+    """`capture-service denoise` with a password, or a certificate, that the router refuses
+    gives up after its bound (--wait S) with one line naming the endpoint, exit 2, next to the
+    shipped config that the same router lets in (so each refusal is the credential's)."""
+    ep = f"tls/localhost:{router}"
+    shipped = (DEPLOY / "denoise-host.json5").read_text()
+    changed = {
+        "wrong-password": ('"change-me-denoise"', '"not-the-password"'),
+        "rogue-certificate": ('"deploy/zenoh/certs/denoise.', f'"{lab}/rogue/viewer.'),
+    }
+    # relative certificate paths resolve from the lab, the router fixture's working directory
+    allowed = service_process("denoise", "--zenoh-config", str(DEPLOY / "denoise-host.json5"), "--connect", ep, "--wait", "3")  # fmt: skip
+    refused = {}
+    for name, (old, new) in changed.items():
+        assert shipped.count(old) in (1, 2), name
+        config = lab / f"denoise-{name}.json5"
+        config.write_text(shipped.replace(old, new))
+        refused[name] = service_process("denoise", "--zenoh-config", str(config), "--connect", ep, "--wait", "3")  # fmt: skip
+    assert wait_until(lambda: "denoising capture/" in allowed.output, 60), allowed.output
+    for name, worker in refused.items():
+        assert wait_until(lambda w=worker: "waiting for a capture service" in w.output, 60), worker.output  # fmt: skip
+        began = time.monotonic()
+        assert worker.wait(30) == 2, (name, worker.output)
+        assert time.monotonic() - began <= 3 + 15, name  # the bound, with room for a loaded machine
+        # one line in all, also from Zenoh's log, which would repeat its own at every retry
+        errors = [line for line in worker.output.splitlines() if "error" in line.lower()]
+        assert errors == [
+            f"capture-service: error: Unable to connect to {ep} (tried for 3 s): nothing answers "
+            "there, or it refused this identity; check that the router runs, and the certificate, "
+            "user and password in the Zenoh config (docs/security.md); `--wait` keeps trying"
+        ], (name, worker.output)
+        assert "Traceback" not in worker.output
+    assert allowed.proc.poll() is None, allowed.output  # still connected, denoising
+    allowed.stop()
+    assert allowed.proc.returncode == 0, allowed.output
+
+
 # --- access control --------------------------------------------------------------------------
 
 

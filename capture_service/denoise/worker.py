@@ -3,6 +3,11 @@ publishes the denoised topics, so denoising can run on another (GPU) host.
 
 Per camera only the newest raw frame waits; an older one still waiting is skipped (counted),
 so a slow worker never builds a backlog.
+
+A worker joins the service (or the lab's router) in client mode, and a client cannot open its
+session before that is up: `open_when_reachable` retries, and gives up after a bounded wait,
+because Zenoh reports a router that refuses the worker's credentials exactly like one that is
+not up yet.
 """
 
 from __future__ import annotations
@@ -16,8 +21,16 @@ from typing import Any
 import zenoh
 
 from capture_service.denoise.runtime import Denoiser
+from capture_service.errors import ConfigError
 from capture_service.queues import NewestWins
 from capture_service.transport.keys import denoiser_alive
+from capture_service.transport.session import (
+    ABSENT_OR_REFUSED,
+    UnreachableError,
+    endpoints,
+    init_zenoh_logging,
+    open_session,
+)
 from capture_service.transport.shm import ShmPayloads
 from capture_service.transport.wire import (
     Rejections,
@@ -28,6 +41,46 @@ from capture_service.transport.wire import (
 )
 
 log = logging.getLogger(__name__)
+
+# how long `capture-service denoise` keeps trying to reach its service or router by default
+# (`--wait S`; `--wait` alone: for ever)
+CONNECT_WAIT_S = 30.0
+# Zenoh logs each refused handshake as an error, every retry again; the worker says it once
+# in its own words (RUST_LOG=warn shows Zenoh's lines)
+_RETRY_LOG_FILTER = "error,zenoh_transport::unicast::establishment::open=off"
+
+
+def open_when_reachable(
+    conf: zenoh.Config,
+    stopped: threading.Event,
+    deadline: float | None = None,
+    give_up_after_s: float | None = CONNECT_WAIT_S,
+    retry_s: float = 1.0,
+) -> zenoh.Session | None:
+    """A client session, opened once its service or router answers: says once that it
+    waits, retries every `retry_s`. After `give_up_after_s` of refusals (None: never) it
+    raises one ConfigError naming the endpoints, as a refused identity looks the same as a
+    router that is not up. None when `stopped` is set or `deadline` (monotonic) passes first.
+    """
+    init_zenoh_logging(_RETRY_LOG_FILTER)
+    started = time.monotonic()
+    waiting = False
+    while True:
+        try:
+            return open_session(conf)
+        except UnreachableError as exc:
+            if give_up_after_s is not None and time.monotonic() - started >= give_up_after_s:
+                raise ConfigError(
+                    f"Unable to connect to {exc.where} (tried for {give_up_after_s:g} s): "
+                    f"{ABSENT_OR_REFUSED}; `--wait` keeps trying"
+                ) from None
+            if not waiting:
+                bound = "" if give_up_after_s is None else f" for up to {give_up_after_s:g} s"
+                where = ", ".join(endpoints(conf, "connect")) or exc.where
+                log.info("waiting for a capture service or router at %s%s ...", where, bound)
+                waiting = True
+        if stopped.wait(retry_s) or (deadline is not None and time.monotonic() >= deadline):
+            return None
 
 
 class DenoiseWorker:

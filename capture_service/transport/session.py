@@ -23,10 +23,12 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 _logging_ready = False
 
 
-def _init_zenoh_logging() -> None:
+def init_zenoh_logging(default: str = "error") -> None:
+    """Zenoh's own log (to stderr) with the `default` filter unless RUST_LOG is set; only the
+    first call in a process counts (open_session makes it with "error")."""
     global _logging_ready
     if not _logging_ready:
-        zenoh.init_log_from_env_or("error")
+        zenoh.init_log_from_env_or(default)
         _logging_ready = True
 
 
@@ -166,6 +168,23 @@ def port_listened_on(host: str, port: int) -> bool:
     return False
 
 
+# what a client is told when it cannot open its session: Zenoh reports a router that refuses
+# this session's certificate or password exactly like one that is not up
+ABSENT_OR_REFUSED = (
+    "nothing answers there, or it refused this identity; check that the router runs, and the "
+    "certificate, user and password in the Zenoh config (docs/security.md)"
+)
+
+
+class UnreachableError(ConfigError):
+    """No endpoint of the session answered, or one refused it (Zenoh cannot tell which);
+    `where` names the endpoints it tried."""
+
+    def __init__(self, where: str, message: str) -> None:
+        super().__init__(message)
+        self.where = where
+
+
 def _has_identity(conf: zenoh.Config, endpoints: list[str]) -> bool:
     """Whether the session presents credentials: a user name, or TLS to the endpoints."""
     user = config_value(conf, "transport/auth/usrpwd/user")
@@ -174,7 +193,7 @@ def _has_identity(conf: zenoh.Config, endpoints: list[str]) -> bool:
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:
     """`zenoh.open`, its errors turned into one plain sentence (no Rust source paths)."""
-    _init_zenoh_logging()
+    init_zenoh_logging()
     try:
         return zenoh.open(conf)
     except Exception as exc:
@@ -189,13 +208,12 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
             if _has_identity(conf, found):
                 # a router that refuses a certificate or a password closes the connection
                 # during the handshake, which Zenoh reports exactly like nobody listening
-                raise ConfigError(
-                    f"Unable to connect to {where}: nothing answers there, or it refused this "
-                    "identity; check that the router runs, and the certificate, user and "
-                    "password in the Zenoh config (docs/security.md)"
+                raise UnreachableError(
+                    where, f"Unable to connect to {where}: {ABSENT_OR_REFUSED}"
                 ) from None
-            raise ConfigError(
+            raise UnreachableError(
+                where,
                 f"Unable to connect to {where}: no capture service answers there; start "
-                "`capture-service run` first, or point --connect at it"
+                "`capture-service run` first, or point --connect at it",
             ) from None
         raise ConfigError(f"cannot open the Zenoh session: {msg}") from None
