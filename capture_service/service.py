@@ -35,6 +35,12 @@ from capture_service.transport.session import (
     exposure_warnings,
     open_session,
 )
+from capture_service.transport.wire import (
+    Rejections,
+    WireFormatError,
+    decode_attachment,
+    decode_image,
+)
 from capture_service.viewer.sink import SinkSpec, spec_from_config
 
 log = logging.getLogger(__name__)
@@ -102,6 +108,10 @@ class CaptureService:
         self.metrics: Any = None  # a metrics.MetricsServer with metrics.port set
         # a denoise.supervisor.WorkerSupervisor with denoiser.isolation process
         self.denoise_supervisor: Any = None
+        # with the worker in a process: its denoised frames, subscribed to for the viewer
+        self._worker_output: Any = None
+        self._worker_ir: dict[str, Any] = {}  # camera -> IR of the newest set (cloud colours)
+        self._worker_rejections = Rejections(log, "the viewer feed of the denoise worker")
         self.ros2: Any = None  # transport.ros2.Ros2Publisher with ros2.enabled
         self._ros2_errors = 0
         self.systemd = Notifier()
@@ -133,7 +143,7 @@ class CaptureService:
         worker_endpoint = self._worker_endpoint() if isolated else None
         denoiser = None if isolated else build_denoiser(dcfg, (cam.height, cam.width))
         if self.rerun_spec.mode != "none":
-            self._start_viewer(sources, denoised=denoiser is not None)
+            self._start_viewer(sources, denoised=denoiser is not None or isolated)
         for warning in exposure_warnings(self._zenoh_conf):
             log.warning("zenoh: %s", warning)
         try:
@@ -177,6 +187,11 @@ class CaptureService:
 
             argv = worker_command(dcfg, worker_endpoint, self.keys.prefix, self.keys.rig)
             self.denoise_supervisor = WorkerSupervisor(argv)
+            if self.viewer is not None:
+                # the in-thread stage hands the viewer its frames; the worker's come over Zenoh
+                self._worker_output = self.session.declare_subscriber(
+                    self.keys.depth("*", "denoised"), self._on_worker_denoised
+                )
         if denoiser is not None:
             self.denoise = DenoiseStage(
                 denoiser, self._publish_denoised, workers=self.config.denoiser.workers
@@ -249,6 +264,7 @@ class CaptureService:
 
     def _undo_start(self) -> None:
         """What start() opened before a later step failed (nothing runs yet)."""
+        self._close_worker_output()
         for part in (self.ros2, self.denoise_supervisor, self.denoise, self.recorder, self.publisher):  # fmt: skip
             if part is not None:
                 part.close()
@@ -278,6 +294,7 @@ class CaptureService:
             self.denoise.close()
         if self.denoise_supervisor is not None:
             self.denoise_supervisor.close()
+        self._close_worker_output()
         with self._recorder_lock:
             if self.recorder is not None:
                 self.recorder.close()
@@ -591,6 +608,8 @@ class CaptureService:
             viewer = self.viewer
             if viewer is not None:
                 viewer.submit_set(item)  # after publishing: never delays the topics
+                if self._worker_output is not None:
+                    self._worker_ir.update((name, f.ir) for name, f in item.frames.items())
             recorder = self.recorder  # read once: a remote stop may replace it
             if recorder is not None:
                 recorder.submit(item)
@@ -606,6 +625,39 @@ class CaptureService:
         viewer = self.viewer
         if viewer is not None:
             viewer.submit_denoised(frame, depth, set_id, t_sync_ns, t_ms)
+
+    def _on_worker_denoised(self, sample: Any) -> None:
+        """A denoised frame of the supervised worker (Zenoh's thread): to the viewer, as the
+        in-thread stage hands over its own (`_publish_denoised`). What does not decode is
+        skipped and counted."""
+        viewer = self.viewer  # read once: close() may clear it from another thread
+        if viewer is None:
+            return
+        key = str(sample.key_expr)
+        try:
+            if sample.attachment is None:
+                raise WireFormatError("no attachment")
+            meta = decode_attachment(sample.attachment.to_bytes())
+            if meta["stream"] != "depth" or meta["stage"] != "denoised":
+                raise WireFormatError(f"a {meta['stage']} {meta['stream']} image on a denoised depth key")  # fmt: skip
+            camera = str(meta["camera"])
+            if camera not in self._metrics:
+                raise WireFormatError(f"camera {camera!r:.40} is not one of the rig's")
+            depth = decode_image(sample.payload.to_bytes(), meta)
+            set_id, t_sync_ns, scale = int(meta["set"]), int(meta["t_sync_ns"]), float(meta["depth_scale"])  # fmt: skip
+            t_ms = meta.get("t_denoise_ms")
+        except (WireFormatError, KeyError, TypeError, ValueError) as exc:
+            self._worker_rejections.add(key, exc)
+            return
+        from capture_service.viewer.rerun_log import CameraFrame
+
+        frame = CameraFrame(camera, None, scale, self._worker_ir.get(camera))
+        viewer.submit_denoised(frame, depth, set_id, t_sync_ns, t_ms if isinstance(t_ms, (int, float)) else None)  # fmt: skip
+
+    def _close_worker_output(self) -> None:
+        if self._worker_output is not None:
+            self._worker_output.undeclare()
+            self._worker_output = None
 
     def _to_ros2(self, publish: Any, *args: Any) -> None:
         """A ROS 2 message that fails is counted and logged once; the native topics go on."""

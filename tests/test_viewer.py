@@ -396,6 +396,50 @@ def test_run_with_rerun_save_reads_back(tmp_path):
 
 
 @pytest.mark.slow
+def test_run_with_the_denoiser_in_a_process_logs_its_denoised_depth(tmp_path):
+    """denoiser.isolation process: the supervised worker's denoised depth reaches the
+    in-service viewer (only the in-thread stage fed it before), equal to what a Zenoh
+    subscriber received, with its point cloud."""
+    path = tmp_path / "isolated.rrd"
+    port = free_port()
+    config = default_mock_config()
+    config.denoiser.isolation = "process"
+    service = CaptureService(config, listen=[endpoint(port)], rerun=parse_spec(f"save={path}"))
+    received: dict[tuple[str, int], np.ndarray] = {}  # (camera, set) -> denoised depth
+    service.start()
+    try:
+        with CaptureClient(connect=[endpoint(port)]) as client:
+            stream = client.subscribe("capture/mock/*/depth/denoised", buffer=64)
+            deadline = time.monotonic() + 120  # the worker starts and loads its model first
+            while time.monotonic() < deadline and not (
+                service.viewer.counters.denoised_logged >= 6 and len(received) >= 6
+            ):
+                msg = stream.get(timeout=0.2)
+                if msg is not None:
+                    received[(msg.meta["camera"], int(msg.meta["set"]))] = msg.image.copy()
+    finally:
+        service.close()
+    status = service.viewer_status
+    assert status is not None and status["errors"] == 0
+    assert status["denoised_logged"] >= 6, status
+
+    rrd = read_rrd(path)
+    cams = [c.name for c in config.cameras]
+    logged = {
+        (cam, s): (rb, i)
+        for cam in cams
+        for s, rb, i in rrd.get(f"/mock/{cam}/image/depth/denoised", {"rows": []})["rows"]
+    }
+    assert len(logged) == status["denoised_logged"], (len(logged), status)
+    common = sorted(set(logged) & set(received))
+    assert common, (sorted(logged), sorted(received))
+    for key in common:
+        rb, i = logged[key]
+        np.testing.assert_array_equal(depth_of(rb, i), received[key])
+    assert any(rrd.get(f"/mock/{cam}/cloud/denoised", {"rows": []})["rows"] for cam in cams)
+
+
+@pytest.mark.slow
 def test_view_logs_a_running_service(tmp_path, service_process):
     port = free_port()
     service = service_process("run", "--listen", endpoint(port), "--duration", "20")
