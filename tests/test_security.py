@@ -6,6 +6,11 @@ only the endpoints, and in the refusal cases one credential, are changed. The ce
 come from the shipped `deploy/zenoh/make-certs.sh`. Every refusal is checked next to the same
 action succeeding for the identity that is allowed it, so that a set-up that blocks
 everything cannot pass.
+
+"Nothing arrived" is asserted only after a positive control crossed the same links after the
+forbidden messages (`_arrives`): Zenoh delivers a link's messages of one priority in order,
+and the router routes each link's messages in the order they came, so a forbidden message
+that the router let through would have arrived before the control did. No fixed sleeps.
 """
 
 from __future__ import annotations
@@ -37,8 +42,6 @@ pytestmark = pytest.mark.skipif(
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 MOCK = Keys("capture", "mock")  # the rig of capture-host-mock.json5
 HFRAME = Keys("capture", "hframe")  # the rig of capture-host.json5
-# long enough for a put to cross the router and back on a loaded 2-core machine
-SETTLE_S = 0.5
 
 Connect = Callable[..., zenoh.Session]
 
@@ -128,6 +131,20 @@ class Received:
     def payloads(self, key: str | None = None) -> set[bytes]:
         with self._lock:
             return {p for k, p in self._got if key is None or k == key}
+
+
+def _arrives(put: Callable[[bytes], Any], seen: Received, label: bytes, timeout: float = 10) -> bool:  # fmt: skip
+    """The positive control: `put(label + b" #n")`, numbered afresh every 0.1 s, until `seen`
+    has one of them (each put goes after everything sent before it on the same links)."""
+    n = 0
+
+    def sent_and_seen() -> bool:
+        nonlocal n
+        n += 1
+        put(label + b" #%d" % n)
+        return any(p.startswith(label) for p in seen.payloads())
+
+    return wait_until(sent_and_seen, timeout, interval=0.1)
 
 
 def _replies(session: zenoh.Session, key: str, timeout: float = 2.0) -> list[bytes]:
@@ -260,7 +277,13 @@ def test_one_identitys_certificate_with_anothers_password_gets_nothing(connect: 
         return b"status" in seen_by_operator.payloads()
 
     assert wait_until(delivered, 10, interval=0.1)
-    time.sleep(SETTLE_S)
+    for k in range(5):
+        capture.put(MOCK.status, b"status %d" % k)
+    # the operator has the control sent after them: the router has routed every status put
+    # above, and would have sent each to the mixed session's subscription at that time (the
+    # mixed session itself may receive nothing at all, so no control can end at it)
+    assert _arrives(lambda m: capture.put(MOCK.status, m), seen_by_operator, b"control")
+    assert {b"status %d" % k for k in range(5)} <= seen_by_operator.payloads()
     assert not seen_by_mixed.payloads(), "a mixed identity received frames"
 
 
@@ -280,10 +303,18 @@ def test_a_viewer_cannot_publish_frames_on_a_rig_key(connect: Connect) -> None:
         return b"from capture-mock" in got.payloads()
 
     assert wait_until(capture_delivered, 10, interval=0.1), "the capture host's frames never came"
+    info = MOCK.info("cam0")
+    calls: list[str] = []
+    answers = capture.declare_queryable(info, _answer(info, b'{"name": "cam0"}', calls))
     for _ in range(5):
         viewer.put(key, b"from viewer")
-    time.sleep(SETTLE_S)
-    assert got.payloads() == {b"from capture-mock"}, "a viewer's put was delivered"
+    # the viewer's link: a query it may make, answered, went to the router after its puts ...
+    assert wait_until(lambda: _replies(viewer, info, 1.0) == [b'{"name": "cam0"}'], 10)
+    # ... and the operator's: the capture host's control on the same key came after them
+    assert _arrives(lambda m: capture.put(key, m), got, b"control from capture-mock")
+    assert b"from viewer" not in got.payloads(), "a viewer's put was delivered"
+    assert b"from capture-mock" in got.payloads()
+    answers.undeclare()
     sub.undeclare()
 
 
@@ -341,7 +372,8 @@ def test_a_capture_host_cannot_publish_or_answer_for_another_rig(connect: Connec
     for _ in range(5):
         mock.put(HFRAME.depth("cam0", "raw"), b"mock on hframe")
         mock.put(HFRAME.status, b"mock on hframe")
-    time.sleep(SETTLE_S)
+    # mock's own rig, on the same link after those, reached the operator
+    assert _arrives(mock_raw.put, got, b"control mock on mock")
     assert b"mock on hframe" not in got.payloads(), "rig mock's host published on rig hframe"
     assert got.payloads(HFRAME.depth("cam0", "raw")) == {b"hframe on hframe"}
 
@@ -355,7 +387,9 @@ def test_a_capture_host_cannot_publish_or_answer_for_another_rig(connect: Connec
         mock.declare_queryable(status, _answer(status, b"impostor", calls_mock)),
     ]
     assert wait_until(lambda: b"hframe" in _replies(operator, status, 1.0), 10)
-    time.sleep(SETTLE_S)
+    # the router has taken mock's declaration (had it accepted it) before this control, sent
+    # on the same link after it; a query then goes to every queryable the router knows
+    assert _arrives(mock_raw.put, got, b"control after the queryable")
     assert _replies(operator, status) == [b"hframe"]
     assert calls_hframe and not calls_mock
     for q in queryables:
@@ -395,13 +429,18 @@ def test_a_denoise_host_reads_raw_and_publishes_denoised_only(connect: Connect) 
     for _ in range(5):
         denoise.put(MOCK.depth("cam0", "raw"), b"raw from denoise")
         denoise.put(MOCK.status, b"status from denoise")
-    time.sleep(SETTLE_S)
+    # what the denoise host may publish, sent after those, reached both readers
     for seen in (seen_by_operator, seen_by_viewer):
+        assert _arrives(denoised.put, seen, b"control denoised")
         assert b"raw from denoise" not in seen.payloads()
         assert b"status from denoise" not in seen.payloads()
     # the capture host's status reached the viewer, not the denoise host (which only sees
-    # its own puts, delivered inside its session)
-    assert b"status" not in denoise_status.payloads()
+    # its own puts, delivered inside its session): the raw frame the capture host sent after
+    # it reached the denoise host
+    capture.put(MOCK.status, b"status again")
+    assert _arrives(raw.put, seen_by_denoise, b"control raw")
+    assert wait_until(lambda: b"status again" in seen_by_viewer.payloads(), 10)
+    assert not {b"status", b"status again"} & denoise_status.payloads()
     assert b"raw" in seen_by_denoise.payloads()
     # (the sessions close at the end; undeclaring a subscription the router refused makes
     # the router log "Unknown subscriber")
