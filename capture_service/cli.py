@@ -180,6 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--max-gb", type=float, metavar="G", help="stop after G GB")
     record.add_argument("--min-free-gb", type=float, metavar="G", help="keep G GB free (1)")
     record.add_argument("--allow-partial", action="store_true", help="also sets missing a camera")
+    record.add_argument(
+        "--codec", choices=["zstd", "png"],
+        help="images of a new recording: zstd (format 2, the default) or png (format 1)",
+    )  # fmt: skip
     record.add_argument("--overwrite", action="store_true", help="--raw-sdk: replace OUT.db3")
     record.add_argument("--rig", default="*", help="start/stop: the rig (the one that answers)")
     _add_zenoh_flags(record, "tcp/127.0.0.1:7447")
@@ -325,6 +329,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="rewrite the checkpoint every S seconds",
     )  # fmt: skip
     train.add_argument("--validate-every", type=int, default=500, metavar="STEPS")
+    train.add_argument(
+        "--huber", type=float, default=0.05, metavar="M",
+        help="supervised: the loss is quadratic up to this error (m), linear beyond",
+    )  # fmt: skip
+    train.add_argument(
+        "--flying-weight", type=float, default=0.2,
+        help="supervised: the weight of the input's flying pixels' mean loss beside the rest's",
+    )  # fmt: skip
     train.add_argument(
         "--resume", action="store_true", help="continue the run in --output where it stopped"
     )
@@ -660,7 +672,7 @@ def _record_sets(args: argparse.Namespace) -> int:
     from capture_service.config import RecorderConfig
 
     config = load_config(args.config) if args.config else default_mock_config()
-    flags = {"every": args.every, "max_gb": args.max_gb, "min_free_gb": args.min_free_gb}
+    flags = {"every": args.every, "max_gb": args.max_gb, "min_free_gb": args.min_free_gb, "codec": args.codec}  # fmt: skip
     update = {k: v for k, v in flags.items() if v is not None}
     update |= {"enabled": True, "directory": args.output}
     update["allow_partial"] = config.recorder.allow_partial or args.allow_partial
@@ -928,6 +940,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         checkpoint_every_s=args.checkpoint_every, validate_every=args.validate_every,
         terms=terms, init=str(args.init) if args.init else None,
         data=str(args.data) if args.data else None,
+        huber_m=args.huber, flying_weight=args.flying_weight,
     )  # fmt: skip
     history = trainer.train(
         args.output, settings, resume=args.resume,

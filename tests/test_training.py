@@ -103,3 +103,46 @@ def test_self_supervised_training_reads_a_recording(tmp_path):
         train(tmp_path / "sup.pt", TrainSettings(**TINY, data=str(tmp_path / "rec")))
     with pytest.raises(UserError, match="recording"):
         train(tmp_path / "none.pt", TrainSettings(**{**TINY, "mode": "self-supervised"}, data=str(tmp_path)))  # fmt: skip
+
+
+from capture_service.training.data import Batch  # noqa: E402
+from capture_service.training.trainer import loss_weights, supervised_loss  # noqa: E402
+
+
+class _Returns(torch.nn.Module):
+    """A 'model' that answers a fixed depth map."""
+
+    def __init__(self, out):
+        super().__init__()
+        self.out = out
+
+    def forward(self, depth, mask):
+        return self.out
+
+
+def _batch(depth, truth):
+    mask = (depth > 0).float()
+    z = torch.zeros(1, 1, 3, 3)
+    return Batch(depth=depth, mask=mask, truth=truth, ir=torch.zeros_like(depth), K=z[0], T_rig_camera=z)  # fmt: skip
+
+
+def test_the_supervised_loss_weighs_rims_and_edges_and_keeps_flying_pixels_apart():
+    truth = torch.full((1, 1, 16, 16), 2.0)
+    truth[..., 8:] = 1.0  # a depth edge between columns 7 and 8
+    depth = truth.clone()
+    depth[..., 2, 2] = 0.0  # a hole
+    w = loss_weights((depth > 0).float(), truth)
+    assert w[0, 0, 2, 3] == 4.0 and w[0, 0, 5, 3] == 1.0  # rim, plain
+    assert w[0, 0, 12, 7] == 3.0 and w[0, 0, 12, 8] == 3.0  # both sides of the edge band
+    # a model 1 cm off everywhere; then also wrong at flying pixels of the input
+    off = (truth + 0.01) * (depth > 0)
+    base = supervised_loss(_Returns(off), _batch(depth, truth), flying_weight=0.2)["total"]
+    flying = depth.clone()
+    flying[..., 12, 7] = 1.5  # 0.5 m off the truth: flies
+    worse = off.clone()
+    worse[..., 12, 7] = 1.5
+    with_fly = supervised_loss(_Returns(worse), _batch(flying, truth), flying_weight=0.2)["total"]
+    # the flying pixel's own mean (Huber at 0.5 m, over its 0.05 m: 0.5 - 0.025) counts 0.2x,
+    # and it no longer counts in the others' mean
+    assert float(base) == pytest.approx(0.5 * 0.01**2 / 0.05, rel=1e-3)
+    assert float(with_fly) == pytest.approx(float(base) + 0.2 * (0.5 - 0.025), rel=1e-3)

@@ -9,6 +9,7 @@ the last write left off, in this session or the next. Beside it: the curve as JS
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import logging
@@ -41,11 +42,10 @@ DEPTH_CLIP_M = (0.3, 10.0)
 VALIDATION_SEED_BASE = 2_000_000_000  # worlds for the learning curve; never trained on
 MODES = ("supervised", "self-supervised")
 VALIDATION_NOISE = ("d415_random", "d415_high_accuracy")
-# the supervised loss: Huber (quadratic under HUBER_M, so it aims at the RMSE inside surfaces,
-# linear above, so flying pixels do not dominate), with more weight where the issue is
+# the supervised loss (`supervised_loss`), with more weight where denoisers do harm
 RIM_WEIGHT = 3.0  # valid pixels touching an invalid one (3x3)
 EDGE_WEIGHT = 2.0  # within 2 px of a true depth edge
-HUBER_M = 0.01
+FLYING_M = 0.1  # an input pixel this far off the truth flies
 
 
 @dataclass
@@ -72,6 +72,13 @@ class TrainSettings:
     # instead of procedural worlds
     data: str | None = None
     validation_crop: tuple[int, int] = (256, 320)  # (H, W) of each held-out frame's centre
+    # supervised: Huber quadratic up to this error (m), so the model aims at the mean (the
+    # RMSE) where it cannot tell which side of an edge a pixel is on, linear beyond
+    huber_m: float = 0.05
+    # supervised: the flying pixels' mean loss counts this much beside the others' (each set
+    # normalised on its own: a few per cent of the pixels would otherwise set what the model
+    # does at every edge)
+    flying_weight: float = 0.2
 
 
 def cpu_has_bf16() -> bool:
@@ -164,16 +171,23 @@ class Validation:
         }
 
 
-def supervised_loss(model: DenoiserNet, b: Batch) -> dict[str, torch.Tensor]:
+def supervised_loss(
+    model: DenoiserNet, b: Batch, huber_m: float = 0.05, flying_weight: float = 0.2
+) -> dict[str, torch.Tensor]:
     """Weighted Huber loss against the synthetic truth over pixels valid in input and truth
-    (see `loss_weights`); also the plain L1 for the log."""
+    (weights: `loss_weights`): the mean over pixels that do not fly in the input, plus
+    `flying_weight` times the mean over those that do (more than `FLYING_M` off). Errors are
+    divided by `huber_m`, so one flying pixel pulls no harder than any pixel that is off by
+    more than that. Also the plain L1, for the log."""
     pred = model(b.depth, b.mask).float()
     valid = b.mask * (b.truth > 0).float()
     weight = loss_weights(b.mask, b.truth) * valid
-    err = pred - b.truth
-    huber = F.huber_loss(pred, b.truth, reduction="none", delta=HUBER_M) / HUBER_M
-    total = (huber * weight).sum() / weight.sum().clamp(min=1.0)
-    l1 = (err.abs() * valid).sum() / valid.sum().clamp(min=1.0)
+    flying = ((b.depth - b.truth).abs() > FLYING_M).float()
+    huber = F.huber_loss(pred, b.truth, reduction="none", delta=huber_m) / huber_m
+    rest, fly = weight * (1.0 - flying), weight * flying
+    total = (huber * rest).sum() / rest.sum().clamp(min=1.0)
+    total = total + flying_weight * (huber * fly).sum() / fly.sum().clamp(min=1.0)
+    l1 = ((pred - b.truth).abs() * valid).sum() / valid.sum().clamp(min=1.0)
     return {"total": total, "l1": l1.detach()}
 
 
@@ -318,7 +332,10 @@ def train(
     elif s.mode == "supervised":
         # a new world every fourth step (four crops a step): rendering one costs a step's time
         crops = pool = WorldPool(rng, refresh_every=16, state=saved_pool)
-        loss_fn = supervised_loss
+        loss_fn = functools.partial(
+            supervised_loss, huber_m=s.huber_m, flying_weight=s.flying_weight
+        )
+
 
         def next_batch() -> Batch:
             return crops.crops(s.batch, s.crop)
