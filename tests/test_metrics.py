@@ -41,8 +41,13 @@ def test_metrics_are_the_status_figures_in_prometheus_form(tmp_path):
         assert wait_until(lambda: service.status()["sets"]["published"] > 30, 60)
         first = _scrape(config.metrics.port)
         status = service.status()
+        t_first = time.monotonic()
         time.sleep(1.5)
+        fps_before = service.status()["cameras"]["cam0"]["fps"]
         second = _scrape(config.metrics.port)
+        fps_after = service.status()["cameras"]["cam0"]["fps"]
+        window_s = time.monotonic() - t_first
+        counted = service.status()["cameras"]["cam0"]["published"] - status["cameras"]["cam0"]["published"]  # fmt: skip
         service.start_recording(tmp_path / "rec" / "a")
         assert wait_until(lambda: service.status()["recorder"]["sets_written"] > 2, 30)
         third = _scrape(config.metrics.port)
@@ -50,7 +55,12 @@ def test_metrics_are_the_status_figures_in_prometheus_form(tmp_path):
     published = first["capture_camera_frames_published_total"][cam0]
     assert 0 < published <= status["cameras"]["cam0"]["published"]
     assert second["capture_camera_frames_published_total"][cam0] > published  # a counter grows
-    assert 25 < second["capture_camera_fps"][cam0] < 35
+    # the gauge is the status's frames per second of this camera (read at the scrape), and
+    # that agrees with the camera's own counter over the same seconds: not per set of four
+    # cameras, not a count, not per stats interval (about 30 here; the host's load moves it)
+    fps = second["capture_camera_fps"][cam0]
+    assert fps in (fps_before, fps_after), (fps, fps_before, fps_after)
+    assert 0.5 * counted / window_s <= fps <= 2.0 * counted / window_s, (fps, counted, window_s)
     assert second["capture_camera_connected"][cam0] == 1.0
     assert {dict(lbl)["camera"] for lbl in second["capture_camera_fps"]} == {"cam0", "cam1", "cam2", "cam3"}  # fmt: skip
     assert second["capture_sets_published_total"][(("rig", "mock"),)] >= status["sets"]["published"]

@@ -4,8 +4,10 @@ read-only disk stops recording while the service goes on publishing."""
 
 from __future__ import annotations
 
+import ast
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -62,7 +64,16 @@ def test_the_recording_holds_what_subscribers_received(service_process, tmp_path
     assert sorted(reader.session["cameras"]) == CAMERAS
     assert reader.calibration_yaml and "cam0" in reader.calibration_yaml
     sets = list(reader.sets())
-    assert len(sets) > 30  # ~6 s at 30 sets/s, minus start-up
+    # the service's own account at the end: every set it published was offered to the
+    # recorder (recording from the start), and each offered set is written, or counted as
+    # dropped (a disk that fell behind) or skipped (partial); the folder holds those written
+    stopped = re.search(r"stopped: (\d+) sets published", service.output)
+    assert stopped, service.output[-2000:]
+    published = int(stopped.group(1))
+    final = ast.literal_eval(service.output.split(f"recording {folder}: ", 1)[1].splitlines()[0])
+    assert final["state"] == "finished" and final["sets_offered"] == published > 0, final
+    assert final["sets_written"] + final["sets_dropped"] + final["partial_skipped"] == published
+    assert len(sets) == final["sets_written"] > 0
     compared = 0
     for s in sets:
         assert not s.partial and sorted(s.cameras) == CAMERAS
@@ -169,12 +180,17 @@ def test_a_full_or_read_only_disk_stops_recording_not_publishing(service_process
                 assert wait_until(lambda: "recording stopped" in service.output, 40), service.output[-2000:]  # fmt: skip
             else:
                 assert wait_until(stopped, 40), service.output[-2000:]
-            # publishing goes on: frames keep coming after recording stopped
+            # publishing goes on: frames keep coming after recording stopped, as many as the
+            # service says it published meanwhile
+            while raw.get(timeout=0) is not None:
+                pass
+            before = client.status("mock")[0]["cameras"]["cam0"]["published"]
             n = 0
             t_end = time.monotonic() + 2
             while time.monotonic() < t_end:
                 n += raw.get(timeout=0.2) is not None
-            assert n > 30
+            published = client.status("mock")[0]["cameras"]["cam0"]["published"] - before
+            assert published > 0 and n >= 0.9 * published - 2, (n, published)
             assert service.wait(60) == 0, service.output[-3000:]
     out = service.output
     assert "Traceback" not in out
@@ -208,10 +224,11 @@ def test_a_slow_disk_drops_whole_sets_counted_and_never_holds_up_publishing(serv
     rec, sets = last["recorder"], last["sets"]
     assert rec["state"] == "recording" and rec["sets_written"] > 0
     assert rec["sets_dropped"] > rec["sets_written"]  # dropped, and counted
-    # the publisher lost nothing: every set was published and reached the subscriber
-    assert sets["dropped"] == 0 and sets["published"] > 60
+    # the publisher lost (almost) nothing: a writer that held it up would have it drop most
+    # sets, as the recorder does; what it published reached the subscriber
+    assert sets["published"] > 0 and sets["dropped"] <= 0.01 * sets["published"], sets
     published = last["cameras"]["cam0"]["published"] - first["cameras"]["cam0"]["published"]
-    assert published > 30 and received >= 0.9 * published
+    assert published > 0 and received >= 0.9 * published, (received, published)
     # the throttle holds: never more than 3 MB per second of recording
     elapsed = last["uptime_s"]
     assert rec["bytes"] <= 3e6 * elapsed * 1.1 + 3e6

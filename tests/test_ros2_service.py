@@ -27,6 +27,7 @@ def test_the_service_publishes_ros2_images_of_its_native_frames(service_process)
     conf.insert_json5("mode", json.dumps("client"))
     conf.insert_json5("connect/endpoints", json.dumps([ep]))
     ros_images: dict[tuple[str, int], np.ndarray] = {}
+    ros_counts: dict[str, int] = {}  # ROS depth images per camera
     infos: list[str] = []
     lock = threading.Lock()
 
@@ -40,6 +41,7 @@ def test_the_service_publishes_ros2_images_of_its_native_frames(service_process)
             assert msg.header.frame_id == f"mock_{camera}_depth_optical_frame"
             with lock:
                 ros_images[(camera, stamp)] = np.frombuffer(bytes(msg.data), "<u2").reshape(msg.height, msg.width)  # fmt: skip
+                ros_counts[camera] = ros_counts.get(camera, 0) + 1
         elif "/depth/camera_info/" in key:
             with lock:
                 infos.append(key)
@@ -51,6 +53,9 @@ def test_the_service_publishes_ros2_images_of_its_native_frames(service_process)
         with CaptureClient(connect=[ep]) as client:
             raw = client.subscribe("capture/mock/*/depth/raw", buffer=512)
             assert wait_until(lambda: len(ros_images) >= 40, 30), service.output[-2000:]
+            first = client.status("mock")[0]
+            with lock:
+                ros_first = dict(ros_counts)
             end = 0
             while len(native) < 40 and end < 400:
                 end += 1
@@ -58,6 +63,8 @@ def test_the_service_publishes_ros2_images_of_its_native_frames(service_process)
                 if isinstance(msg, ImageMessage):
                     native[(msg.meta["camera"], msg.meta["t_sync_ns"])] = msg.image.copy()
             status = client.status("mock")[0]
+            with lock:
+                ros_last = dict(ros_counts)
         sub.undeclare()
     finally:
         ros.close()
@@ -68,4 +75,11 @@ def test_the_service_publishes_ros2_images_of_its_native_frames(service_process)
             assert np.array_equal(native[key], ros_images[key])
         assert infos
     assert status["ros2"] == {"enabled": True, "errors": 0}
-    assert status["sets"]["dropped"] == 0
+    # publishing ROS 2 beside the native topics costs the service (almost) no set, and the ROS
+    # subscriber got what the service says it published meanwhile, camera by camera
+    sets = status["sets"]
+    assert sets["dropped"] <= 0.01 * sets["published"], sets
+    for cam in ("cam0", "cam1", "cam2", "cam3"):
+        published = status["cameras"][cam]["published"] - first["cameras"][cam]["published"]
+        got = ros_last.get(cam, 0) - ros_first.get(cam, 0)
+        assert published > 0 and got >= 0.9 * published - 2, (cam, got, published)

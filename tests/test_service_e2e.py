@@ -87,11 +87,21 @@ def test_subscriber_receives_every_raw_frame_intact(service_process):
         assert key == f"capture/mock/{meta['camera']}/depth/raw"
         by_cam[meta["camera"]].append(meta)
     assert sorted(by_cam) == ["cam0", "cam1", "cam2", "cam3"]
+    # the service's own account of the run (its last line): no set dropped, and each camera's
+    # frames published are its sets' (every set holds each camera's frame but a partial one)
+    stopped = re.search(r"stopped: (\d+) sets published \(\d+ complete, (\d+) partial\), (\d+) dropped", service.output)  # fmt: skip
+    assert stopped, service.output[-2000:]
+    sets_published, sets_partial, sets_dropped = map(int, stopped.groups())
+    assert sets_dropped == 0
     for cam, metas in by_cam.items():
-        assert published[cam] >= 240  # ~10 s at 30 fps, less start-up
+        assert abs(published[cam] - sets_published) <= sets_partial + 2, (cam, published, stopped)
         frames = {m["frame"] for m in metas}
         assert len(frames) == len(metas)  # no duplicates
+        # the subscriber got what the service says it published ...
         assert len(frames) >= 0.99 * published[cam], (cam, len(frames), published[cam])
+        # ... and that is every frame the camera numbered from the first to the last it got
+        span = max(frames) - min(frames) + 1
+        assert len(frames) >= 0.99 * span, (cam, len(frames), span)
 
     # attachments follow the contract
     for _, meta, _ in depth:
