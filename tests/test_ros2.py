@@ -1,12 +1,9 @@
 """The ROS 2 (rmw_zenoh) topics, read back with an independent decoder: plain Zenoh
 subscribers and liveliness queries, rosbags' CDR decoder and type hashes, zenoh-ext's own
-deserialiser, and the system's libxxhash for the GIDs."""
+deserialiser, and for the GIDs the xxHash project's own XXH3-128 test vectors."""
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
-import random
 import re
 import threading
 import time
@@ -199,33 +196,75 @@ def test_keys_tokens_and_qos_reproduce_the_design_documents_examples():
     )
 
 
-def _libxxhash() -> Any:
-    path = ctypes.util.find_library("xxhash")
-    if path is None:
-        pytest.skip("no libxxhash on this machine")
+# XXH3_128bits, seed 0, as (low64, high64), from the xxHash project itself (Cyan4973/xxHash
+# @b2e9dbb, cli/xsum_sanity_check.c, XSUM_XXH128_testdata): inputs of these lengths cut from
+# its sanity buffer, one per branch of the algorithm (0, 1-3, 4-8, 9-16, 17-128, 129-240,
+# one block, several blocks)
+XXH128_SANITY = {
+    0: (0x6001C324468D497F, 0x99AA06D3014798D8),
+    1: (0xC44BDFF4074EECDB, 0xA6CD5E9392000F6A),
+    6: (0x3E7039BDDA43CFC6, 0x082AFE0B8162D12A),
+    12: (0x061A192713F69AD9, 0x6E3EFD8FC7802B18),
+    24: (0x1E7044D28B1B901D, 0x0CE966E4678D3761),
+    48: (0xF942219AED80F67B, 0xA002AC4E5478227E),
+    81: (0x5E8BAFB9F95FB803, 0x4952F58181AB0042),
+    222: (0xF1AEBD597CEC6B3A, 0x337E09641B948717),
+    403: (0xCDEB804D65C6DEA4, 0x1B6DE21E332DD73D),
+    512: (0x617E49599013CB6B, 0x18D2D110DCC9BCA1),
+    2048: (0xDD59E2C3A5F038E0, 0xF736557FD47073A5),
+    2240: (0x6E73A90539CF2948, 0xCCB134FBFA7CE49D),
+    2367: (0xCB37AEB9E5D361ED, 0xE89C0F6FF369B427),
+}
+# short strings, as the reference command line prints them (`printf %s abc | xxhsum -H2`,
+# xxHash 0.8.1): the canonical form, high64 then low64, big-endian
+XXH128_STRINGS = {
+    b"": "99aa06d3014798d86001c324468d497f",
+    b"a": "a96faf705af16834e6c632b61e964e1f",
+    b"abc": "06b05ab6733a618578af5f94892f3950",
+    b"xxhash": "9c8b437c78cac00a376072e24bfdf4d2",
+    b"Hello, World!": "531df2844447dd5077db03842cd75395",
+}
+# the GID of a publisher token as this module made it before it used the xxhash package (its
+# own port of XXH3-128), kept so that the GIDs a running system has seen stay the same
+REGRESSION_TOKEN = (
+    "@ros2_lv/0/f0e1d2c3b4a5968778695a4b3c2d1e0f/0/1/MP/%/%mock/capture_service/"
+    "%mock%cam0%depth%image_rect_raw/sensor_msgs::msg::dds_::Image_/"
+    "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47/::,:,:,:,,"
+)
+REGRESSION_GID = bytes.fromhex("fb1866b2403f34ca71cc55ab2578bf1d")
 
-    class Hash128(ctypes.Structure):
-        _fields_ = [("low64", ctypes.c_uint64), ("high64", ctypes.c_uint64)]
 
-    lib = ctypes.CDLL(path)
-    lib.XXH3_128bits.restype = Hash128
-    lib.XXH3_128bits.argtypes = [ctypes.c_char_p, ctypes.c_size_t]
-    return lib
+def _sanity_buffer(n: int) -> bytes:
+    """xxHash's XSUM_fillTestBuffer: the top byte of PRIME32 * PRIME64**i (mod 2**64)."""
+    out, gen = bytearray(), 2654435761
+    for _ in range(n):
+        out.append(gen >> 56)
+        gen = (gen * 11400714785074694797) & (2**64 - 1)
+    return bytes(out)
 
 
-def test_gid_is_xxh3_128_of_the_token_as_libxxhash_computes_it():
-    lib = _libxxhash()
-    rnd = random.Random(7)
-    # every branch of XXH3-128: 0, 1-3, 4-8, 9-16, 17-128, 129-240 bytes and long inputs
-    for n in [*range(0, 260), 511, 1024, 1025, 2049, 4000]:
-        data = rnd.randbytes(n)
-        h = lib.XXH3_128bits(data, n)
-        assert ros2.xxh3_128(data) == (h.low64, h.high64), n
-    token = DOC_TALKER_TOKEN.encode()
-    h = lib.XXH3_128bits(token, len(token))
-    assert ros2.gid_of(DOC_TALKER_TOKEN) == h.low64.to_bytes(8, "little") + h.high64.to_bytes(
-        8, "little"
-    )
+def _le(low: int, high: int) -> bytes:
+    return low.to_bytes(8, "little") + high.to_bytes(8, "little")
+
+
+def test_gid_is_xxh3_128_by_the_xxhash_projects_own_test_vectors():
+    buffer = _sanity_buffer(max(XXH128_SANITY))
+    for n, (low, high) in XXH128_SANITY.items():
+        assert ros2.gid_of(buffer[:n]) == _le(low, high), n
+    for text, canonical in XXH128_STRINGS.items():
+        digest = bytes.fromhex(canonical)
+        low, high = int.from_bytes(digest[8:], "big"), int.from_bytes(digest[:8], "big")
+        assert ros2.gid_of(text) == _le(low, high), text
+        assert ros2.gid_of(text.decode()) == ros2.gid_of(text)  # a str token: its UTF-8
+
+
+def test_a_publishers_gid_is_what_it_was():
+    token = ros2.publisher_token(
+        0, "f0e1d2c3b4a5968778695a4b3c2d1e0f", 0, 1, "/mock", ros2.NODE_NAME,
+        "/mock/cam0/depth/image_rect_raw", ros2.IMAGE, ros2.IMAGE_QOS,
+    )  # fmt: skip
+    assert token == REGRESSION_TOKEN
+    assert ros2.gid_of(token) == REGRESSION_GID
 
 
 def test_attachment_is_zenoh_ext_serialisation_of_seq_timestamp_gid():

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import xxhash
 import zenoh
 import zenoh.ext
 
@@ -168,12 +169,16 @@ def publisher_token(
     )
 
 
-def gid_of(token: str) -> bytes:
-    """An entity's GID as rmw_zenoh derives it: XXH3-128 of its liveliness token, the low
-    64 bits then the high 64 bits, little-endian. Graph queries (`ros2 topic info -v`) show
-    this GID, and the attachment carries the same."""
-    low, high = xxh3_128(token.encode())
-    return low.to_bytes(8, "little") + high.to_bytes(8, "little")
+def gid_of(token: str | bytes) -> bytes:
+    """An entity's GID as rmw_zenoh derives it: XXH3-128 (seed 0) of its liveliness token, the
+    low 64 bits then the high 64 bits, little-endian (rmw_zenoh copies the hash's `low64` and
+    `high64` in that order on a little-endian host). Graph queries (`ros2 topic info -v`)
+    show this GID, and the attachment carries the same.
+
+    `xxh3_128_intdigest` is `high64 << 64 | low64`, so its 16 little-endian bytes are that;
+    `xxh3_128_digest` would be the canonical, big-endian form (high64 first), reversed."""
+    data = token.encode() if isinstance(token, str) else token
+    return xxhash.xxh3_128_intdigest(data).to_bytes(16, "little")
 
 
 _ATTACHMENT = struct.Struct("<qqB")
@@ -323,163 +328,6 @@ def tf_message_cdr(stamp_ns: int, transforms: list[Transform]) -> bytes:
         cdr.f64s(t.translation)
         cdr.f64s(t.rotation)
     return bytes(cdr.buf)
-
-
-# --- XXH3-128 (rmw_zenoh's GIDs) -------------------------------------------------------------
-# A port of the portable XXH3_128bits (seed 0, default secret) that rmw_zenoh carries as
-# simplified_xxhash3.cpp; it runs once per publisher, so speed does not matter here.
-
-_M64 = (1 << 64) - 1
-_P32_1, _P32_2, _P32_3 = 0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D
-_P64_1, _P64_2, _P64_3 = 0x9E3779B185EBCA87, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9
-_P64_4, _P64_5 = 0x85EBCA77C2B2AE63, 0x27D4EB2F165667C5
-_PRIME_MX1, _PRIME_MX2 = 0x165667919E3779F9, 0x9FB21C651E98DF25
-_SECRET = bytes.fromhex(
-    "b8fe6c3923a44bbe7c01812cf721ad1cded46de9839097db7240a4a4b7b3671f"
-    "cb79e64eccc0e578825ad07dccff7221b8084674f743248ee03590e6813a264c"
-    "3c2852bb91c300cb88d0658b1b532ea371644897a20df94e3819ef46a9deacd8"
-    "a8fa763fe39c343ff9dcbbc7c70b4f1d8a51e04bcdb45931c89f7ec9d9787364"
-    "eac5ac8334d3ebc3c581a0fffa1363eb170ddd51b7f0da49d316552629d4689e"
-    "2b16be587d47a1fc8ff8b8d17ad031ce45cb3a8f95160428afd7fbcabb4b407e"
-)
-
-
-def _r64(b: bytes, i: int) -> int:
-    return int.from_bytes(b[i : i + 8], "little")
-
-
-def _r32(b: bytes, i: int) -> int:
-    return int.from_bytes(b[i : i + 4], "little")
-
-
-def _fold64(a: int, b: int) -> int:
-    p = a * b
-    return (p & _M64) ^ (p >> 64)
-
-
-def _avalanche(h: int) -> int:
-    h ^= h >> 37
-    h = (h * _PRIME_MX1) & _M64
-    return h ^ (h >> 32)
-
-
-def _xxh64_avalanche(h: int) -> int:
-    h ^= h >> 33
-    h = (h * _P64_2) & _M64
-    h ^= h >> 29
-    h = (h * _P64_3) & _M64
-    return h ^ (h >> 32)
-
-
-def _mix16(d: bytes, i: int, s: int) -> int:
-    return _fold64(_r64(d, i) ^ _r64(_SECRET, s), _r64(d, i + 8) ^ _r64(_SECRET, s + 8))
-
-
-def _mix32(acc: tuple[int, int], d: bytes, i1: int, i2: int, s: int) -> tuple[int, int]:
-    lo, hi = acc
-    lo = (lo + _mix16(d, i1, s)) & _M64
-    lo ^= (_r64(d, i2) + _r64(d, i2 + 8)) & _M64
-    hi = (hi + _mix16(d, i2, s + 16)) & _M64
-    hi ^= (_r64(d, i1) + _r64(d, i1 + 8)) & _M64
-    return lo, hi
-
-
-def _finish_mid(acc: tuple[int, int], n: int) -> tuple[int, int]:
-    lo, hi = acc
-    h_lo = (lo + hi) & _M64
-    h_hi = (lo * _P64_1 + hi * _P64_4 + n * _P64_2) & _M64
-    return _avalanche(h_lo), (-_avalanche(h_hi)) & _M64
-
-
-def _xxh3_long(d: bytes, n: int) -> tuple[int, int]:
-    acc = [_P32_3, _P64_1, _P64_2, _P64_3, _P64_4, _P32_2, _P64_5, _P32_1]
-
-    def accumulate(inp: int, sec: int) -> None:
-        for lane in range(8):
-            value = _r64(d, inp + 8 * lane)
-            key = value ^ _r64(_SECRET, sec + 8 * lane)
-            acc[lane ^ 1] = (acc[lane ^ 1] + value) & _M64
-            acc[lane] = (acc[lane] + (key & 0xFFFFFFFF) * (key >> 32)) & _M64
-
-    stripes_per_block = (len(_SECRET) - 64) // 8
-    block_len = 64 * stripes_per_block
-    blocks = (n - 1) // block_len
-    for b in range(blocks):
-        for s in range(stripes_per_block):
-            accumulate(b * block_len + s * 64, s * 8)
-        for lane in range(8):  # scramble
-            a = acc[lane]
-            a ^= a >> 47
-            a ^= _r64(_SECRET, len(_SECRET) - 64 + 8 * lane)
-            acc[lane] = (a * _P32_1) & _M64
-    for s in range(((n - 1) - block_len * blocks) // 64):
-        accumulate(blocks * block_len + s * 64, s * 8)
-    accumulate(n - 64, len(_SECRET) - 64 - 7)
-
-    def merge(sec: int, start: int) -> int:
-        r = start
-        for i in range(4):
-            key = sec + 16 * i
-            r += _fold64(acc[2 * i] ^ _r64(_SECRET, key), acc[2 * i + 1] ^ _r64(_SECRET, key + 8))
-        return _avalanche(r & _M64)
-
-    return merge(11, (n * _P64_1) & _M64), merge(len(_SECRET) - 64 - 11, ~(n * _P64_2) & _M64)
-
-
-def xxh3_128(d: bytes) -> tuple[int, int]:
-    """XXH3_128bits(d) as (low64, high64)."""
-    n = len(d)
-    if n == 0:
-        return (
-            _xxh64_avalanche(_r64(_SECRET, 64) ^ _r64(_SECRET, 72)),
-            _xxh64_avalanche(_r64(_SECRET, 80) ^ _r64(_SECRET, 88)),
-        )
-    if n <= 3:
-        combined_l = (d[0] << 16) | (d[n >> 1] << 24) | d[n - 1] | (n << 8)
-        swapped = int.from_bytes(combined_l.to_bytes(4, "little"), "big")
-        combined_h = ((swapped << 13) | (swapped >> 19)) & 0xFFFFFFFF
-        return (
-            _xxh64_avalanche(combined_l ^ (_r32(_SECRET, 0) ^ _r32(_SECRET, 4))),
-            _xxh64_avalanche(combined_h ^ (_r32(_SECRET, 8) ^ _r32(_SECRET, 12))),
-        )
-    if n <= 8:
-        keyed = (_r32(d, 0) + (_r32(d, n - 4) << 32)) ^ (_r64(_SECRET, 16) ^ _r64(_SECRET, 24))
-        m = keyed * ((_P64_1 + (n << 2)) & _M64)
-        lo, hi = m & _M64, m >> 64
-        hi = (hi + (lo << 1)) & _M64
-        lo ^= hi >> 3
-        lo ^= lo >> 35
-        lo = (lo * _PRIME_MX2) & _M64
-        lo ^= lo >> 28
-        return lo, _avalanche(hi)
-    if n <= 16:
-        input_hi = _r64(d, n - 8)
-        m = (_r64(d, 0) ^ input_hi ^ _r64(_SECRET, 32) ^ _r64(_SECRET, 40)) * _P64_1
-        lo, hi = m & _M64, m >> 64
-        lo = (lo + ((n - 1) << 54)) & _M64
-        input_hi ^= _r64(_SECRET, 48) ^ _r64(_SECRET, 56)
-        hi = (hi + input_hi + (input_hi & 0xFFFFFFFF) * (_P32_2 - 1)) & _M64
-        lo ^= int.from_bytes(hi.to_bytes(8, "little"), "big")
-        h = lo * _P64_2
-        h_lo, h_hi = h & _M64, ((h >> 64) + hi * _P64_2) & _M64
-        return _avalanche(h_lo), _avalanche(h_hi)
-    acc = ((n * _P64_1) & _M64, 0)
-    if n <= 128:
-        if n > 32:
-            if n > 64:
-                if n > 96:
-                    acc = _mix32(acc, d, 48, n - 64, 96)
-                acc = _mix32(acc, d, 32, n - 48, 64)
-            acc = _mix32(acc, d, 16, n - 32, 32)
-        return _finish_mid(_mix32(acc, d, 0, n - 16, 0), n)
-    if n <= 240:
-        for i in range(32, 160, 32):
-            acc = _mix32(acc, d, i - 32, i - 16, i - 32)
-        acc = (_avalanche(acc[0]), _avalanche(acc[1]))
-        for i in range(160, n + 1, 32):
-            acc = _mix32(acc, d, i - 32, i - 16, 3 + i - 160)
-        return _finish_mid(_mix32(acc, d, n - 16, n - 32, 136 - 17 - 16), n)
-    return _xxh3_long(d, n)
 
 
 # --- publishing ------------------------------------------------------------------------------
