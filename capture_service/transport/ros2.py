@@ -426,8 +426,8 @@ class Ros2Publisher:
         topics: set[str] | None = None,
         shm: ShmPayloads | None = None,
     ) -> None:
-        """`shm`: the service's shared-memory payloads, so local ROS 2 subscribers get frames
-        the way native ones do."""
+        """`shm`: the service's shared-memory payloads, so local subscribers on this Zenoh
+        get frames the way native ones do (rmw_zenoh's older Zenoh gets copies: docs/ros2.md)."""
         self.shm = shm
         if not 0 <= domain_id <= 232:
             raise ValueError(f"ROS_DOMAIN_ID must be in 0..232, not {domain_id}")
