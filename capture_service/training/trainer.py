@@ -336,7 +336,6 @@ def train(
             supervised_loss, huber_m=s.huber_m, flying_weight=s.flying_weight
         )
 
-
         def next_batch() -> Batch:
             return crops.crops(s.batch, s.crop)
     else:
