@@ -78,7 +78,7 @@ def test_calibrate_live_and_from_a_recording_recovers_the_mock_poses(service_pro
 
     started = _cli("record", "start", "calib", "--every", "10", "--connect", ep)
     assert started.returncode == 0, started.stderr
-    assert wait_until(lambda: "recorded" in service.output and len(list((tmp_path / "recordings" / "calib").glob("seg-*/*_ir.png"))) >= 4 * 20, 90)  # fmt: skip
+    assert wait_until(lambda: "recorded" in service.output and len(list((tmp_path / "recordings" / "calib").glob("seg-*/*_ir.npy.zst"))) >= 4 * 20, 90)  # fmt: skip
     assert _cli("record", "stop", "--connect", ep).returncode == 0
     service.stop()
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from test_export_ddd import CAMERAS, SCALES, frameset, record, rig, session, stream_intrinsics
 
+from capture_service.recording import format as recording_format
 from capture_service.recording.dataset import DatasetError, MultiViewDataset, depth_to_mm
 from capture_service.recording.device_repository import repository_matrix
 from capture_service.recording.export_ddd import export_ddd
@@ -109,7 +110,8 @@ def test_construction_reads_no_pixel(tmp_path: Path, monkeypatch: pytest.MonkeyP
     def no_reads(*args: object) -> None:
         raise AssertionError("an image was read")
 
-    monkeypatch.setattr(cv2, "imread", no_reads)
+    monkeypatch.setattr(cv2, "imread", no_reads)  # an export's PNGs
+    monkeypatch.setattr(recording_format, "read_image", no_reads)  # a recording's images
     for path in (tmp_path / "rec", tmp_path / "out"):
         ds = MultiViewDataset(path)
         assert len(ds) == 4
@@ -121,8 +123,8 @@ def test_construction_reads_no_pixel(tmp_path: Path, monkeypatch: pytest.MonkeyP
     with pytest.raises(IndexError, match="set 4 of a dataset of 4"):
         ds[4]
     # a damaged image is found when its set is read, naming the file
-    (tmp_path / "rec" / "seg-0001" / "00000023_cam0_ir.png").write_bytes(b"\x89PNG")
-    with pytest.raises(RecordingError, match=r"00000023_cam0_ir\.png: missing or not a readable image"):  # fmt: skip
+    (tmp_path / "rec" / "seg-0001" / "00000023_cam0_ir.npy.zst").write_bytes(b"\x28\xb5\x2f\xfd")
+    with pytest.raises(RecordingError, match=r"00000023_cam0_ir\.npy\.zst: not a readable image \(set 23\): truncated"):  # fmt: skip
         ds[2]
 
 

@@ -18,6 +18,7 @@ import pytest
 from capture_service.frames import Frame, FrameSet, Intrinsics
 from capture_service.recording.format import (
     FORMAT,
+    FORMAT_V1,
     RecordingError,
     RecordingReader,
     RecordingWriter,
@@ -68,19 +69,20 @@ def _files(folder: Path) -> dict[str, bytes]:
     }
 
 
-def test_round_trip_is_pixel_exact_and_documents_every_field(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("codec", "fmt", "ext"), [("zstd", FORMAT, ".npy.zst"), ("png", FORMAT_V1, ".png")])  # fmt: skip
+def test_round_trip_is_pixel_exact_and_documents_every_field(tmp_path: Path, codec: str, fmt: str, ext: str) -> None:  # fmt: skip
     rng = np.random.default_rng(1)
     folder = tmp_path / "rec"
     written = [_frameset(rng, i, truth=i != 1) for i in (3, 4, 5)]
-    with RecordingWriter(folder, SESSION, calibration_yaml="cam0: {}\n") as w:
-        assert w.segment == 1
+    with RecordingWriter(folder, SESSION, calibration_yaml="cam0: {}\n", codec=codec) as w:
+        assert w.segment == 1 and w.codec == codec
         n_bytes = sum(w.write_set(fs) for fs in written)
         assert w.sets_written == 3
     reader = RecordingReader(folder)
-    assert reader.session["format"] == FORMAT and reader.session["rig"] == "test"
+    assert reader.session["format"] == fmt and reader.session["rig"] == "test"
     assert "created" in reader.session and reader.calibration_yaml == "cam0: {}\n"
-    pngs = sum(p.stat().st_size for p in folder.glob("seg-0001/*.png"))
-    assert n_bytes == pngs + (folder / "sets.jsonl").stat().st_size
+    images = sum(p.stat().st_size for p in folder.glob(f"seg-0001/*{ext}"))
+    assert n_bytes == images + (folder / "sets.jsonl").stat().st_size
 
     sets = list(reader.sets())
     assert [s.set_id for s in sets] == [3, 4, 5]
@@ -105,10 +107,11 @@ def test_round_trip_is_pixel_exact_and_documents_every_field(tmp_path: Path) -> 
                 frame.t_global_ns,
                 frame.t_host_ns,
             )
-            assert meta["depth"] == f"seg-0001/{fs.set_id:08d}_{cam}_depth.png"
-            assert meta["ir"] == f"seg-0001/{fs.set_id:08d}_{cam}_ir.png"
+            assert meta["depth"] == f"seg-0001/{fs.set_id:08d}_{cam}_depth{ext}"
+            assert meta["ir"] == f"seg-0001/{fs.set_id:08d}_{cam}_ir{ext}"
 
     info = reader.info()
+    assert (info["format"], info["codec"]) == (fmt, codec)
     assert info["sets"] == 3 and info["segments"] == 1 and info["cameras"] == CAMERAS
     assert info["duration_s"] == pytest.approx(2 * 33_333_333 / 1e9)
     assert info["partial"] == 0 and info["size_bytes"] == sum(map(len, _files(folder).values()))
@@ -169,8 +172,8 @@ def test_temporary_files_are_never_listed_nor_left_behind(tmp_path: Path) -> Non
     with RecordingWriter(folder, SESSION) as w:
         w.write_set(_frameset(rng, 0))
         # what a writer killed mid-image leaves
-        (folder / "seg-0001" / "00000001_cam0_depth.png.tmp").write_bytes(b"\x89PNG half")
-    assert not [p for p in folder.rglob("*.tmp") if p.name != "00000001_cam0_depth.png.tmp"]
+        (folder / "seg-0001" / "00000001_cam0_depth.npy.zst.tmp").write_bytes(b"half")
+    assert not [p for p in folder.rglob("*.tmp") if p.name != "00000001_cam0_depth.npy.zst.tmp"]
     for s in RecordingReader(folder).sets():
         for cam in s.cameras.values():
             assert not any(str(cam[k]).endswith(".tmp") for k in ("depth", "ir", "truth"))
@@ -260,9 +263,9 @@ def test_unreadable_recordings_are_errors_that_name_the_file(tmp_path: Path) -> 
     folder = tmp_path / "rec"
     with RecordingWriter(folder, SESSION) as w:
         w.write_set(_frameset(rng, 0))
-    (folder / "seg-0001" / "00000000_cam1_ir.png").unlink()
+    (folder / "seg-0001" / "00000000_cam1_ir.npy.zst").unlink()
     (s,) = RecordingReader(folder).sets()
-    with pytest.raises(RecordingError, match=r"00000000_cam1_ir\.png: missing or not a readable"):
+    with pytest.raises(RecordingError, match=r"00000000_cam1_ir\.npy\.zst: missing or not a readable"):  # fmt: skip
         s.load()
 
 

@@ -1,17 +1,21 @@
 """The on-disk format of synchronised recordings (docs/recording-format.md).
 
 A recording folder holds `session.json`, an optional `calibration.yaml`, the index `sets.jsonl`
-and one `seg-NNNN/` folder of PNG images per recording run. The writer only ever creates files
+and one `seg-NNNN/` folder of images per recording run: in version 2 each image is a
+zstd-compressed NPY file (`.npy.zst`), in version 1 a PNG. The writer only ever creates files
 under temporary names and renames them into place, and it appends a set's index line only after
 every image of the set exists, so a killed writer leaves a recording whose every indexed set loads.
+`read_image` is the one reader of a recording's images, of either version.
 """
 
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import re
+import sys
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -24,12 +28,23 @@ from typing import Any
 import cv2
 import numpy as np
 import numpy.typing as npt
+from numpy.lib import format as npy
+
+if sys.version_info >= (3, 14):
+    from compression import zstd
+else:
+    from backports import zstd
 
 from capture_service.errors import UserError
 from capture_service.frames import FrameSet
 from capture_service.stats import percentile
 
-FORMAT = "capture-service/recording/1"
+FORMAT_V1 = "capture-service/recording/1"  # PNG images
+FORMAT_V2 = "capture-service/recording/2"  # zstd-compressed NPY images
+# recorder.codec -> the format a new recording of it is; a writer writes FORMAT by default
+CODECS = {"zstd": FORMAT_V2, "png": FORMAT_V1}
+FORMAT = FORMAT_V2
+_SUFFIX = {FORMAT_V1: ".png", FORMAT_V2: ".npy.zst"}
 
 SESSION = "session.json"
 CALIBRATION = "calibration.yaml"
@@ -52,6 +67,14 @@ _PNG_PARAMS = [
 ]
 if hasattr(cv2, "IMWRITE_PNG_FILTER"):
     _PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+# Version 2: zstd level 1 on the raw little-endian pixels. On the mock rig's 640x360 frames, one
+# thread, a set of 4 depth + 4 IR images encodes in 9 ms where the PNG above takes 31 (a third
+# to a fifth of the CPU across runs), depth at 0.23 of the raw size against PNG's 0.28, IR at
+# 0.77 against 0.64: sets of the same size (benchmarks/results/recording_codecs.md). Levels
+# 2-3 are barely smaller and much slower.
+ZSTD_LEVEL = 1
+# a frame that would decompress to more is damage, not an image (64 MiB: 4096x8192 z16)
+_MAX_IMAGE_BYTES = 64 << 20
 # the writer sets these session keys itself
 _RESERVED = ("format", "created")
 
@@ -145,6 +168,91 @@ def _segment_numbers(folder: Path) -> list[int]:
     return sorted(numbers)
 
 
+def encode_image(img: npt.NDArray[Any], fmt: str = FORMAT) -> bytes:
+    """One image's file content in recording format `fmt`: a PNG (version 1), or a zstd frame
+    of an NPY file holding the (H, W) little-endian array (version 2)."""
+    if fmt == FORMAT_V1:
+        ok, buf = cv2.imencode(".png", img, _PNG_PARAMS)
+        if not ok:
+            raise ValueError(f"a {img.dtype} {img.shape} image cannot be PNG-encoded")
+        return buf.tobytes()
+    little = np.ascontiguousarray(img, dtype=img.dtype.newbyteorder("<"))
+    header = io.BytesIO()
+    npy.write_array_header_1_0(header, npy.header_data_from_array_1_0(little))
+    # zstd releases the GIL while it compresses: the images of a set are encoded side by side
+    return zstd.compress(header.getvalue() + little.tobytes(), ZSTD_LEVEL)
+
+
+def _decode_npy_zst(data: bytes) -> npt.NDArray[Any]:
+    """The array of a version 2 image file; ValueError saying what is wrong with it."""
+    d = zstd.ZstdDecompressor()
+    try:
+        raw = d.decompress(data, max_length=_MAX_IMAGE_BYTES)
+    except zstd.ZstdError as exc:
+        raise ValueError(f"not zstd data ({exc})") from None
+    if not d.eof:
+        if not d.needs_input:
+            raise ValueError(f"it decompresses to more than {_MAX_IMAGE_BYTES >> 20} MiB")
+        raise ValueError(f"truncated: {len(data)} bytes end inside the zstd frame")
+    if d.unused_data:
+        raise ValueError(f"{len(d.unused_data)} bytes follow the zstd frame")
+    f = io.BytesIO(raw)
+    try:
+        version = npy.read_magic(f)
+    except ValueError as exc:
+        raise ValueError(f"no NPY file in the zstd frame ({exc})") from None
+    if version != (1, 0):
+        raise ValueError(f"NPY version {version[0]}.{version[1]} in the zstd frame, not 1.0")
+    try:
+        shape, fortran_order, dtype = npy.read_array_header_1_0(f)
+    except ValueError as exc:
+        raise ValueError(f"a damaged NPY header in the zstd frame ({exc})") from None
+    if fortran_order or len(shape) != 2:
+        raise ValueError(f"a {'Fortran-ordered ' if fortran_order else ''}{shape} array, not (H, W)")  # fmt: skip
+    want = int(np.prod(shape)) * dtype.itemsize
+    if len(raw) - f.tell() != want:
+        raise ValueError(f"{len(raw) - f.tell()} bytes of pixels where {shape} {dtype} needs {want}")  # fmt: skip
+    if dtype.hasobject or dtype.kind not in "ui":
+        raise ValueError(f"pixels of type {dtype}")
+    # a copy: the caller owns a writable array, as with cv2.imread
+    return np.frombuffer(raw, dtype, offset=f.tell()).reshape(shape).astype(dtype.newbyteorder("="))
+
+
+def read_image(path: Path, dtype: type[np.generic], what: str = "") -> npt.NDArray[Any]:
+    """The (H, W) image of a recording file of either version (by its name: `.png` version 1,
+    `.npy.zst` version 2), checked to be of `dtype`. Anything else raises RecordingError in one
+    line naming the file, what is wrong, and `what` (e.g. "set 12")."""
+    where = f" ({what})" if what else ""
+    img: npt.NDArray[Any]
+    if path.name.endswith(_SUFFIX[FORMAT_V2]):
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise RecordingError(
+                f"{path}: missing or not a readable image{where}: {exc.strerror or exc}; restore "
+                "the file, or skip the set"
+            ) from None
+        try:
+            img = _decode_npy_zst(data)
+        except ValueError as exc:
+            raise RecordingError(
+                f"{path}: not a readable image{where}: {exc}; restore the file, or skip the set"
+            ) from None
+    else:
+        png = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if png is None:
+            raise RecordingError(
+                f"{path}: missing or not a readable image{where}; restore the file, or skip the set"
+            )
+        img = png
+    if img.dtype != dtype or img.ndim != 2:
+        raise RecordingError(
+            f"{path}: a {img.dtype} {img.shape} image where (H, W) {np.dtype(dtype)} is "
+            "expected; restore the file, or skip the set"
+        )
+    return img
+
+
 def _read_session(folder: Path) -> dict[str, Any]:
     path = folder / SESSION
     try:
@@ -159,9 +267,10 @@ def _read_session(folder: Path) -> dict[str, Any]:
         ) from None
     if not isinstance(session, dict):
         raise RecordingError(f"{path}: must be a JSON object; restore it from a backup")
-    if session.get("format") != FORMAT:
+    if session.get("format") not in _SUFFIX:
+        known = " or ".join(repr(f) for f in _SUFFIX)
         raise RecordingError(
-            f"{path}: format {session.get('format')!r} is not {FORMAT!r}; read it with the "
+            f"{path}: format {session.get('format')!r} is not {known}; read it with the "
             "capture-service version that wrote it"
         )
     return session
@@ -194,13 +303,18 @@ class RecordingWriter:
         allow_partial: bool = False,
         encoders: int = 2,
         encoder_setup: Callable[[], object] | None = None,
+        codec: str = "zstd",
+        record_truth: bool = True,
     ) -> None:
+        """`codec`: "zstd" writes format version 2, "png" version 1, into a new folder; a
+        folder that holds a recording goes on in its own version (see `format`).
+        `record_truth`: also write the frames' clean depth, where they carry one."""
+        if codec not in CODECS:
+            raise ValueError(f"codec {codec!r} is not one of {', '.join(CODECS)}")
         self.folder = Path(folder)
         self.allow_partial = allow_partial
-        # encoder_setup runs in each encoding thread first (the recorder lowers their priority)
-        self._pool = ThreadPoolExecutor(
-            max_workers=max(1, encoders), thread_name_prefix="png", initializer=encoder_setup
-        )
+        self.record_truth = record_truth
+        self.format = CODECS[codec]
         self.fsync_every_s = fsync_every_s
         session = {k: v for k, v in session.items() if k not in _RESERVED}
         # fail on an unserialisable session before anything is created
@@ -211,9 +325,15 @@ class RecordingWriter:
 
         self.folder.mkdir(parents=True, exist_ok=True)
         if (self.folder / SESSION).exists():
-            _read_session(self.folder)  # resume only a recording of this format
+            # resume only a recording of a format this reads, and in its own version: one
+            # folder never mixes image formats
+            self.format = _read_session(self.folder)["format"]
         else:
             self._create(session, calibration_yaml)
+        # encoder_setup runs in each encoding thread first (the recorder lowers their priority)
+        self._pool = ThreadPoolExecutor(
+            max_workers=max(1, encoders), thread_name_prefix="encode", initializer=encoder_setup
+        )
 
         fd = os.open(
             self.folder / INDEX,
@@ -232,6 +352,7 @@ class RecordingWriter:
             os.fsync(fd)
         except BaseException:
             os.close(fd)
+            self._pool.shutdown(wait=False)
             raise
         self._fd = fd
         self._last_sync = time.monotonic()
@@ -243,7 +364,7 @@ class RecordingWriter:
                 f"{self.folder} is not empty and holds no recording ({SESSION} is missing); "
                 "record into a new or empty folder"
             )
-        doc = {"format": FORMAT, **session, "created": _now_iso()}
+        doc = {"format": self.format, **session, "created": _now_iso()}
         _write_atomic(self.folder / SESSION, _json_bytes(doc, indent=2), durable=True)
         if calibration_yaml is not None:
             _write_atomic(self.folder / CALIBRATION, calibration_yaml.encode(), durable=True)
@@ -280,6 +401,11 @@ class RecordingWriter:
         return self._segment
 
     @property
+    def codec(self) -> str:
+        """What the images are written with: "zstd" (version 2) or "png" (version 1)."""
+        return next(c for c, f in CODECS.items() if f == self.format)
+
+    @property
     def sets_written(self) -> int:
         return self._sets_written
 
@@ -305,15 +431,16 @@ class RecordingWriter:
                 if not _CAMERA_NAME.fullmatch(name):
                     raise ValueError(f"camera name {name!r} must match {_CAMERA_NAME.pattern}")
                 jobs += [(name, "depth", frame.depth), (name, "ir", frame.ir)]
-                if frame.truth is not None:
+                if frame.truth is not None and self.record_truth:
                     jobs.append((name, "truth", frame.truth))
             for name, kind, img in jobs:
                 _check_image(name, kind, img)
-            # PNG encoding is most of the cost and OpenCV releases the GIL while it runs: the
-            # images of one set are encoded side by side
+            # encoding is most of the cost, and both zstd and OpenCV's PNG release the GIL
+            # while they run: the images of one set are encoded side by side
+            fmt, suffix = self.format, _SUFFIX[self.format]
             encoded = dict(zip(
                 [(name, kind) for name, kind, _ in jobs],
-                self._pool.map(lambda job: cv2.imencode(".png", job[2], _PNG_PARAMS), jobs),
+                self._pool.map(lambda job: encode_image(job[2], fmt), jobs),
                 strict=True,
             ))  # fmt: skip
             for name, frame in fs.frames.items():
@@ -322,13 +449,11 @@ class RecordingWriter:
                 for kind in ("depth", "ir", "truth"):
                     if (name, kind) not in encoded:
                         continue
-                    ok, buf = encoded[(name, kind)]
-                    if not ok:
-                        raise ValueError(f"camera {name}: the {kind} image cannot be PNG-encoded")
-                    path = self._segment_dir / f"{stem}_{kind}.png"
-                    _write_atomic(path, buf.tobytes(), durable=False)
+                    data = encoded[(name, kind)]
+                    path = self._segment_dir / f"{stem}_{kind}{suffix}"
+                    _write_atomic(path, data, durable=False)
                     written.append(path)
-                    n_bytes += len(buf)
+                    n_bytes += len(data)
                     rel[kind] = f"{seg}/{path.name}"
                 # int()/float(): sources may hand numpy scalars, which json refuses
                 cameras[name] = {
@@ -455,19 +580,7 @@ class RecordedSet:
                 f"{self.folder / INDEX}: set {self.set_id} names no image path ({rel!r}); "
                 "the index is damaged, restore it from a backup"
             )
-        path = self.folder / rel
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise RecordingError(
-                f"{path}: missing or not a readable image (set {self.set_id}); restore the "
-                "file, or skip the set"
-            )
-        if img.dtype != dtype or img.ndim != 2:
-            raise RecordingError(
-                f"{path}: a {img.dtype} {img.shape} image where (H, W) {np.dtype(dtype)} is "
-                "expected; restore the file, or skip the set"
-            )
-        return img
+        return read_image(self.folder / rel, dtype, f"set {self.set_id}")
 
 
 class RecordingReader:
@@ -476,6 +589,7 @@ class RecordingReader:
     def __init__(self, folder: Path) -> None:
         self.folder = Path(folder)
         self.session = _read_session(self.folder)
+        self.format: str = self.session["format"]
         cal = self.folder / CALIBRATION
         self.calibration_yaml: str | None = (
             cal.read_text(encoding="utf-8") if cal.exists() else None
@@ -542,8 +656,14 @@ class RecordingReader:
             folder=self.folder,
         )
 
+    @property
+    def codec(self) -> str:
+        """What the images are: "zstd" (format version 2) or "png" (version 1)."""
+        return next(c for c, f in CODECS.items() if f == self.format)
+
     def info(self) -> dict[str, Any]:
-        """Summary: sets, segments, cameras, duration, partial sets, size on disk, skew."""
+        """Summary: format, version and codec, sets, segments, cameras, duration, partial
+        sets, size on disk, skew."""
         count = partial = 0
         first = last = None
         cameras: set[str] = set()
@@ -561,6 +681,9 @@ class RecordingReader:
                 with contextlib.suppress(OSError):  # a temporary file renamed meanwhile
                     size += os.stat(os.path.join(root, name)).st_size
         return {
+            "format": self.format,
+            "version": int(self.format.rsplit("/", 1)[1]),
+            "codec": self.codec,
             "sets": count,
             "segments": len(_segment_numbers(self.folder)),
             "cameras": sorted(cameras),

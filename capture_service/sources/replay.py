@@ -1,11 +1,12 @@
 """Replaying a recording: its sets go through the normal pipeline (sync, publish, denoise,
 viewer, recorder) as if the cameras were there, with the recorded set ids and timestamps.
 
-One conductor thread reads the index and decodes the PNGs a few sets ahead (OpenCV releases
-the GIL while decoding, so two decoder threads share the work), then releases every camera's
-frame of a set at once, at the recorded pace scaled by `speed`. It releases a set only when
-every camera has taken the previous one, so the cameras stay in step at any speed and the sync
-stage regroups exactly the recorded sets; at speed 0 that hand-over is the only pace.
+One conductor thread reads the index and decodes the images a few sets ahead (zstd and
+OpenCV release the GIL while decoding, so two decoder threads share the work), then releases
+every camera's frame of a set at once, at the recorded pace scaled by `speed`. It releases a
+set only when every camera has taken the previous one, so the cameras stay in step at any speed
+and the sync stage regroups exactly the recorded sets; at speed 0 that hand-over is the only
+pace.
 """
 
 from __future__ import annotations
@@ -165,7 +166,7 @@ class ReplayConductor:
 
     def _run(self) -> None:
         try:
-            with ThreadPoolExecutor(DECODERS, thread_name_prefix="replay-png") as pool:
+            with ThreadPoolExecutor(DECODERS, thread_name_prefix="replay-decode") as pool:
                 id_offset = t_offset = frame_offset = 0
                 while not self._stop.is_set():
                     first_t = last_t = last_id = None
