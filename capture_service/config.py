@@ -251,8 +251,22 @@ class RecorderConfig(_Model):
     )
     every: int = Field(1, ge=1, description="Record one set in this many (by set id).")
     allow_partial: bool = Field(False, description="Also record sets that miss a camera.")
-    queue_sets: int = Field(
-        16, ge=1, description="Sets waiting for the disk; beyond, the oldest is dropped, counted."
+    codec: Literal["zstd", "png"] = Field(
+        "zstd",
+        description="How images are stored in a new recording: zstd (format version 2, about "
+        "a fifth of PNG's CPU at the same size) or png (version 1, for readers that only know "
+        "PNG). A folder that already holds a recording goes on in its own version.",
+    )
+    queue_s: float = Field(
+        1.0,
+        gt=0,
+        le=60,
+        description="Seconds of sets that may wait for the encoders and the disk: the queue "
+        "holds the rig's set rate over `every` times this (at least 4 sets, at most 1 GiB of "
+        "images); beyond, the oldest is dropped, counted.",
+    )
+    queue_sets: int | None = Field(
+        None, ge=1, description="A fixed number of sets waiting for the disk instead of queue_s."
     )
     min_free_gb: float = Field(
         1.0, ge=0, description="Stop recording (cleanly) when the disk has less free space."

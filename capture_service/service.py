@@ -19,7 +19,7 @@ from capture_service.denoise.stage import DenoiseStage
 from capture_service.errors import ConfigError
 from capture_service.frames import CameraInfo, Frame, FrameSet
 from capture_service.queues import DropOldest
-from capture_service.recording.recorder import Recorder
+from capture_service.recording.recorder import Recorder, queue_length
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
 from capture_service.stats import percentile
@@ -472,10 +472,19 @@ class CaptureService:
         text = (
             calibration.read_text(encoding="utf-8") if calibration else builtin_calibration_text()
         )
+        every = every or rec.every
+        # the queue holds queue_s seconds of the sets the recorder is offered
+        cams = self.config.cameras
+        sets_per_s = max((c.fps for c in cams), default=30) / every
+        # the clean depth is part of the output only when asked for (--truth; a replay of a
+        # recording that holds it): the mock's frames always carry it, for the live error
+        truth = self.config.mock.truth
+        set_bytes = sum(c.width * c.height * (3 + 2 * truth) for c in cams)
+        queue_sets = queue_length(rec.queue_s, sets_per_s, set_bytes, rec.queue_sets)
         return Recorder(
-            folder, session, text, every=every or rec.every, allow_partial=rec.allow_partial,
-            queue_sets=rec.queue_sets, min_free_gb=rec.min_free_gb, max_gb=max_gb or rec.max_gb,
-            max_write_mb_s=rec.max_write_mb_s,
+            folder, session, text, every=every, allow_partial=rec.allow_partial,
+            queue_sets=queue_sets, min_free_gb=rec.min_free_gb, max_gb=max_gb or rec.max_gb,
+            max_write_mb_s=rec.max_write_mb_s, codec=rec.codec, record_truth=truth,
         )  # fmt: skip
 
     # --- data path -------------------------------------------------------------------------
@@ -603,6 +612,10 @@ class CaptureService:
             pub.publish_frameset(item)
             self._sets_published += 1
             self._skew_ms.append(item.skew_ns / 1e6)
+            # the recorder before the best-effort stages: its writer wakes first
+            recorder = self.recorder  # read once: a remote stop may replace it
+            if recorder is not None:
+                recorder.submit(item)
             if self.denoise is not None:
                 self.denoise.submit(item)
             viewer = self.viewer
@@ -610,9 +623,6 @@ class CaptureService:
                 viewer.submit_set(item)  # after publishing: never delays the topics
                 if self._worker_output is not None:
                     self._worker_ir.update((name, f.ir) for name, f in item.frames.items())
-            recorder = self.recorder  # read once: a remote stop may replace it
-            if recorder is not None:
-                recorder.submit(item)
 
     def _publish_denoised(
         self, frame: Frame, depth: Any, set_id: int, t_sync_ns: int, t_ms: float

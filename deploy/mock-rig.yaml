@@ -29,7 +29,9 @@ recorder:
   # directory: recordings (the default, in the working directory; a path written here is taken from this file's folder)
   every: 1
   allow_partial: false
-  queue_sets: 16       # sets waiting for the disk; the oldest is dropped beyond
+  codec: zstd          # images of a new recording: zstd (format 2) or png (format 1)
+  queue_s: 1.0         # seconds of sets waiting for the encoders and the disk; the oldest is dropped beyond
+  queue_sets: null     # or a fixed number of sets
   min_free_gb: 1
   max_gb: null
   max_write_mb_s: null

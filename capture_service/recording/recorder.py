@@ -1,15 +1,17 @@
 """The recorder stage: published sets to a recording folder, never slowing capture.
 
 The dispatch thread only offers a set (`submit`: a bounded queue that drops the oldest set,
-counted, when the disk is slower than the rig). One writer thread, niced like the other
-background stages, encodes and writes. A write error (read-only folder, disk full) or free
-space below the guard stops recording with one log line and a status field; the service goes
-on publishing.
+counted, when the disk or the encoders are slower than the rig). One writer thread and its two
+encoder threads run niced, below capture but above the best-effort denoiser (RECORDER_NICE <
+denoise.stage.WORKER_NICE): on a small host the recording takes the CPU it needs and the
+denoiser what is left. A write error (read-only folder, disk full) or free space below the guard
+stops recording with one log line and a status field; the service goes on publishing.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import shutil
 import threading
 import time
@@ -23,8 +25,28 @@ from capture_service.recording.format import RecordingWriter
 
 log = logging.getLogger(__name__)
 
+# below capture (0), above the denoise workers (denoise.stage.WORKER_NICE, 10): the Linux
+# scheduler gives a thread at nice 5 three times the CPU of one at 10 when they compete
 RECORDER_NICE = 5
 FREE_SPACE_CHECK_S = 1.0
+MIN_QUEUE_SETS = 4
+# the queue never holds more than this much of images (a 4-camera 1280x720 rig with truth
+# makes 18 MB sets)
+MAX_QUEUE_BYTES = 1 << 30
+
+
+def queue_length(
+    queue_s: float, sets_per_s: float, set_bytes: int, fixed: int | None = None
+) -> int:
+    """How many sets the recorder's queue holds: `fixed` when given, else `queue_s` seconds of
+    the sets it is offered (the rig's set rate over `every`), at least MIN_QUEUE_SETS and at
+    most MAX_QUEUE_BYTES of images."""
+    if fixed is not None:
+        return max(1, fixed)
+    n = max(MIN_QUEUE_SETS, math.ceil(queue_s * sets_per_s))
+    if set_bytes > 0:
+        n = min(n, max(MIN_QUEUE_SETS, MAX_QUEUE_BYTES // set_bytes))
+    return n
 
 
 class Recorder:
@@ -39,6 +61,8 @@ class Recorder:
         min_free_gb: float = 1.0,
         max_gb: float | None = None,
         max_write_mb_s: float | None = None,
+        codec: str = "zstd",
+        record_truth: bool = True,
     ) -> None:
         self.folder = folder
         self.every = max(1, every)
@@ -49,9 +73,12 @@ class Recorder:
         self.max_write_bytes_s = None if max_write_mb_s is None else max_write_mb_s * 1e6
         self._write_due = 0.0  # monotonic time by which the bytes written so far are "paid"
         self._writer = RecordingWriter(
-            folder, session, calibration_yaml, allow_partial=allow_partial,
-            encoder_setup=lambda: lower_this_thread(RECORDER_NICE, "a recorder's PNG encoder"),
+            folder, session, calibration_yaml, allow_partial=allow_partial, codec=codec,
+            record_truth=record_truth,
+            encoder_setup=lambda: lower_this_thread(RECORDER_NICE, "a recorder's image encoder"),
         )  # fmt: skip
+        self.codec = self._writer.codec
+        self.queue_sets = queue_sets
         self._queue: DropOldest[FrameSet] = DropOldest(queue_sets)
         self._cond = threading.Condition()
         self._closing = False
@@ -65,7 +92,9 @@ class Recorder:
         self.free_bytes: int | None = None  # at the last free-space check
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
-        log.info("recording to %s (segment %d)", folder, self._writer.segment)
+        log.info("recording to %s (segment %d, %s, %s; queue of %d sets)", folder, self._writer.segment, self._writer.format, self.codec, queue_sets)  # fmt: skip
+        if self.codec != codec:
+            log.warning("recording to %s: it holds a %s recording, so its images stay %s (recorder.codec: %s applies to new folders)", folder, self._writer.format, self.codec, codec)  # fmt: skip
 
     @property
     def dropped(self) -> int:
@@ -152,6 +181,7 @@ class Recorder:
                 "state": self.state,
                 "folder": str(self.folder),
                 "segment": self._writer.segment,
+                "codec": self.codec,
                 "sets_offered": self.offered,
                 "sets_written": self.written,
                 "sets_dropped": self.dropped,
