@@ -1,13 +1,17 @@
 """Recording cost: the capture rate and publish latency with recording off and on.
 
-The built-in mock rig (4 x 640x360 at 30 fps) runs in this process for `--seconds`, twice
-back to back in one run: without recording, then recording every set to a folder on the
-local disk (`--dir`, a temporary folder by default). For each: frames published per camera
-per second, sets dropped by the assembler, publish latency (frame arrival to publication)
-p50 / p99, process CPU; with recording, the sets written and dropped by the recorder and the
-data rate. Counts cover the measured seconds only, after two seconds of warm-up.
+The built-in mock rig (4 cameras at 30 fps, 640x360 or `--size WxH`) runs in this process for
+`--seconds`, back to back in one run: without recording, then recording every set to a folder
+on the local disk (`--dir`, a temporary folder by default) once per codec of `--codecs`
+(zstd: recording format 2, png: format 1). For each: frames published per camera per second,
+sets dropped by the assembler, publish latency (frame arrival to publication) p50 / p99,
+process CPU; with recording, the sets written and dropped by the recorder and the data rate;
+with `--denoise` (the shipped model, as `capture-service run` has it), the sets the denoiser
+finished and skipped. Counts cover the measured seconds only, after two seconds of warm-up.
 
     python benchmarks/recording.py --seconds 10 --out benchmarks/results/recording.json
+    python benchmarks/recording.py --seconds 10 --denoise --out benchmarks/results/recording_denoise.json
+    python benchmarks/recording.py --seconds 10 --size 1280x720 --out benchmarks/results/recording_720p.json
 """
 
 from __future__ import annotations
@@ -30,11 +34,22 @@ from capture_service.service import CaptureService
 from capture_service.stats import percentile
 
 
-def one_run(seconds: float, folder: Path | None) -> dict[str, Any]:
+def one_run(
+    seconds: float,
+    folder: Path | None,
+    codec: str = "zstd",
+    size: tuple[int, int] = (640, 360),
+    denoise: bool = False,
+    truth: bool = False,
+) -> dict[str, Any]:
     config = default_mock_config()
-    config.denoiser.enabled = False
+    for cam in config.cameras:
+        cam.width, cam.height = size
+    config.denoiser.enabled = denoise
+    config.mock.truth = truth
     if folder is not None:
         config.recorder.enabled, config.recorder.directory = True, folder
+        config.recorder.codec = codec  # type: ignore[assignment]
     service = CaptureService(config, listen=[f"tcp/127.0.0.1:{free_port()}"])
     service.start()
     rec = service.recorder
@@ -42,12 +57,15 @@ def one_run(seconds: float, folder: Path | None) -> dict[str, Any]:
         time.sleep(2.0)  # warm-up: clocks settle, render workers fill
 
         def counts() -> dict[str, Any]:
+            stats = service.denoise.stats if service.denoise is not None else None
             return {
                 "published": {c: m.published for c, m in service._metrics.items()},
                 "dropped": service._sets_dropped,
                 "written": rec.written if rec else 0,
                 "rec_dropped": rec.dropped if rec else 0,
                 "bytes": rec.bytes if rec else 0,
+                "denoised": stats.sets_done if stats else 0,
+                "denoise_skipped": stats.skipped if stats else 0,
             }
 
         before = counts()
@@ -63,6 +81,7 @@ def one_run(seconds: float, folder: Path | None) -> dict[str, Any]:
     p50, p99 = percentile(latency, 50), percentile(latency, 99)
     result: dict[str, Any] = {
         "recording": folder is not None,
+        "codec": codec if folder is not None else None,
         "fps_per_camera": {c: round((p1[c] - p0[c]) / wall, 2) for c in p0},
         "sets_dropped_by_assembler": after["dropped"] - before["dropped"],
         "publish_latency_ms_p50": None if p50 is None else round(p50, 2),
@@ -74,7 +93,13 @@ def one_run(seconds: float, folder: Path | None) -> dict[str, Any]:
             sets_written_per_s=round((after["written"] - before["written"]) / wall, 2),
             sets_dropped_by_recorder=after["rec_dropped"] - before["rec_dropped"],
             mb_per_s=round((after["bytes"] - before["bytes"]) / wall / 1e6, 1),
+            recorder_queue_sets=rec.queue_sets,
             recorder_state=rec.state,
+        )
+    if denoise:
+        result.update(
+            denoised_sets_per_s=round((after["denoised"] - before["denoised"]) / wall, 2),
+            denoise_skipped=after["denoise_skipped"] - before["denoise_skipped"],
         )
     return result
 
@@ -83,16 +108,29 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--dir", type=Path, help="where to record (a temporary folder)")
+    parser.add_argument("--codecs", default="zstd,png", help="recorder.codec of each recording run")  # fmt: skip
+    parser.add_argument("--size", default="640x360", help="every camera's mode, WxH (30 fps)")
+    parser.add_argument("--denoise", action="store_true", help="denoise as `run` does by default")  # fmt: skip
+    parser.add_argument("--truth", action="store_true", help="also record the mock's clean depth")  # fmt: skip
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
+    width, height = (int(v) for v in args.size.split("x"))
+    kw: dict[str, Any] = {"size": (width, height), "denoise": args.denoise, "truth": args.truth}
     with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
-        runs = [one_run(args.seconds, None), one_run(args.seconds, Path(tmp) / "rec")]
+        runs = [one_run(args.seconds, None, **kw)]
+        for codec in args.codecs.split(","):
+            runs.append(one_run(args.seconds, Path(tmp) / f"rec-{codec}", codec, **kw))
+            print(runs[-1], flush=True)
     report = {
         "benchmark": "recording",
         "date": time.strftime("%Y-%m-%d"),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "load_average_at_end": os.getloadavg(),
         "python": platform.python_version(),
         "seconds_per_run": args.seconds,
+        "size": args.size,
+        "denoise": args.denoise,
+        "truth": args.truth,
         "runs": runs,
     }
     write_report(report, args.out)
