@@ -174,6 +174,44 @@ class Then:
                 close()
 
 
+class Memo:
+    """A stateless denoiser loaded once whose outputs are kept by input array, so that a
+    second method built on it (`Then`) does not run it again over the same frames."""
+
+    def __init__(self, load: Callable[[], DepthDenoiser]) -> None:
+        self._load = load
+        self._denoiser: DepthDenoiser | None = None
+        self._outputs: dict[int, tuple[U16, U16]] = {}  # id(input) -> (input, output)
+
+    def user(self) -> DepthDenoiser:
+        return _MemoUser(self)
+
+    def denoise(self, depth: U16, depth_scale: float, camera: str = "") -> U16:
+        kept = self._outputs.get(id(depth))
+        if kept is not None and kept[0] is depth:
+            return kept[1]
+        if self._denoiser is None:
+            self._denoiser = self._load()
+        out = self._denoiser.denoise(depth, depth_scale, camera)
+        self._outputs[id(depth)] = (depth, out)  # the input kept alive: its id stays its own
+        return out
+
+
+class _MemoUser:
+    """What `Memo.user` hands out: the memo's model id and outputs; closing it is a no-op
+    (the memo's outputs serve the next user)."""
+
+    temporal = False
+
+    def __init__(self, memo: Memo) -> None:
+        self._memo = memo
+        self.model_id = "memo"
+        self.providers = ["memo"]
+
+    def denoise(self, depth: U16, depth_scale: float, camera: str = "") -> U16:
+        return self._memo.denoise(depth, depth_scale, camera)
+
+
 def sdk_temporal(alpha: float, delta: float) -> RealSenseDisparityChain:
     """librealsense's temporal filter alone, in the disparity domain (the spatial filter at
     alpha 1, magnitude 1: the pixel keeps its own value)."""
@@ -360,10 +398,12 @@ def evaluate(
             methods[name] = (kind, _bound(make, t.params))
         temporal = results["tuning"][setting].get("rs-chain", {}).get("params")
         for name, load in models.items():
-            methods[name] = ("model", load)
-            if temporal is not None:  # the same model, then the SDK's temporal filter
+            # one run of the model serves both rows: its outputs are kept for the second
+            memo = Memo(load)
+            methods[name] = ("model", memo.user)
+            if temporal is not None:  # the same outputs, then the SDK's temporal filter
                 a, d = temporal["temporal_alpha"], temporal["temporal_delta"]
-                methods[f"{name}+sdk-temporal"] = ("model then temporal filter", _then(load, a, d))
+                methods[f"{name}+sdk-temporal"] = ("model then temporal filter", _then(memo.user, a, d))  # fmt: skip
         rows: dict[str, Any] = {}
         scores: dict[str, Scores] = {}
         for name, (kind, load) in methods.items():
@@ -582,6 +622,8 @@ def markdown(results: Mapping[str, Any]) -> str:
         f"{m['frames_per_view']} frames per static view, scored on the last (temporal filters "
         f"get the rest as history). RMSE in mm with 95 % bootstrap intervals over worlds. "
         f"Flying pixels (raw over 100 mm off) are scored apart; the other regions exclude them. "
+        f"ms: per frame, on this machine, beside whatever else ran; for a model then the "
+        f"temporal filter, the filter's alone (the model's outputs are reused). "
         f"{m['seconds']:.0f} s, {m['date']}.",
         "",
     ]
