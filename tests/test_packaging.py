@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 from conftest import endpoint, free_port
 
+from capture_service.denoise import SHIPPED_MODEL
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -91,7 +93,7 @@ def test_the_service_runs_from_a_wheel_install_in_an_empty_directory(wheel: Path
     )  # fmt: skip
     output = result.stdout + result.stderr
     assert result.returncode == 0, output[-3000:]
-    assert "denoiser d415_filtered@" in output and "no denoising" not in output
+    assert f"denoiser {SHIPPED_MODEL.stem}@" in output and "no denoising" not in output
     assert "rig mock, 4 cameras" in output
     assert "Traceback" not in output
     assert not any(empty.iterdir())  # nothing written where it ran

@@ -15,6 +15,7 @@ from conftest import endpoint, free_port, wait_until
 
 from capture_service.client import CaptureClient, ImageMessage, JsonMessage
 from capture_service.config import default_mock_config
+from capture_service.denoise import SHIPPED_MODEL
 from capture_service.sources.mock.rig import MockRig
 
 pytestmark = pytest.mark.slow
@@ -226,5 +227,6 @@ def test_run_denoises_by_default_with_the_shipped_model(service_process, flags):
     if flags:
         assert not denoised and status == {"enabled": False}
     else:
-        assert denoised and all(m["model"].startswith("d415_filtered@") for m in denoised)
+        shipped = f"{SHIPPED_MODEL.stem}@"
+        assert denoised and all(m["model"].startswith(shipped) for m in denoised)
         assert status["providers"] == ["OpenVINO CPU (fp32)"]
