@@ -30,7 +30,7 @@ def test_a_run_writes_its_checkpoint_curve_and_history(tmp_path, caplog):
     with caplog.at_level(logging.INFO, logger="capture_service.training.trainer"):
         history = train(out, TrainSettings(**TINY))
     run = history["runs"][-1]
-    assert run["steps"] == 6 and run["mode"] == "supervised" and run["form"] == "filtered"
+    assert run["steps"] == 6 and run["mode"] == "supervised" and run["form"] == "chain"
     assert run["command"].startswith("capture-service") and run["wall_time_s"] > 0
     assert "procedural worlds" in run["data"]
     curve = json.loads((tmp_path / "run.curve.json").read_text())
