@@ -312,6 +312,16 @@ def tune_widening(
     return Tuned(name, best, float(evaluate(best)["rmse_mm"]), table, position)
 
 
+# librealsense's filter options, with the SDK's own ranges as limits
+SDK_SPATIAL = {
+    "spatial_delta": Axis((4.0, 8.0, 16.0), lo=1.0, hi=50.0),
+    "spatial_alpha": Axis((0.35, 0.5, 0.7), lo=0.25, hi=1.0, step=1.4),
+    "magnitude": Axis((1, 2, 3), lo=1, hi=5, integer=True, step=1),
+}
+SDK_TEMPORAL = {
+    "temporal_alpha": Axis((0.1, 0.2, 0.4), lo=0.0, hi=1.0),
+    "temporal_delta": Axis((10.0, 20.0, 40.0), lo=1.0, hi=100.0),
+}
 # the baselines and their search axes; limits are the libraries' own option ranges
 BASELINES: dict[str, tuple[Callable[[Params], DepthDenoiser], dict[str, Axis]]] = {
     "median": (
@@ -320,31 +330,15 @@ BASELINES: dict[str, tuple[Callable[[Params], DepthDenoiser], dict[str, Axis]]] 
     ),
     "rs-spatial": (  # librealsense on one frame: disparity, spatial, depth (SDK ranges)
         lambda p: RealSenseDisparityChain(**p),
-        {
-            "spatial_delta": Axis((4.0, 8.0, 16.0), lo=1.0, hi=50.0),
-            "spatial_alpha": Axis((0.35, 0.5, 0.7), lo=0.25, hi=1.0, step=1.4),
-            "magnitude": Axis((1, 2, 3), lo=1, hi=5, integer=True, step=1),
-        },
+        dict(SDK_SPATIAL),
     ),
     "rs-chain": (  # librealsense: disparity, spatial, temporal, depth (SDK ranges)
         lambda p: RealSenseDisparityChain(**p),
-        {
-            "spatial_delta": Axis((4.0, 8.0, 16.0), lo=1.0, hi=50.0),
-            "spatial_alpha": Axis((0.35, 0.5, 0.7), lo=0.25, hi=1.0, step=1.4),
-            "magnitude": Axis((1, 2, 3), lo=1, hi=5, integer=True, step=1),
-            "temporal_alpha": Axis((0.1, 0.2, 0.4), lo=0.0, hi=1.0),
-            "temporal_delta": Axis((10.0, 20.0, 40.0), lo=1.0, hi=100.0),
-        },
+        {**SDK_SPATIAL, **SDK_TEMPORAL},
     ),
     "median+rs-chain": (
         lambda p: RealSenseDisparityChain(median=3, **p),
-        {
-            "spatial_delta": Axis((4.0, 8.0, 16.0), lo=1.0, hi=50.0),
-            "spatial_alpha": Axis((0.35, 0.5, 0.7), lo=0.25, hi=1.0, step=1.4),
-            "magnitude": Axis((1, 2, 3), lo=1, hi=5, integer=True, step=1),
-            "temporal_alpha": Axis((0.1, 0.2, 0.4), lo=0.0, hi=1.0),
-            "temporal_delta": Axis((10.0, 20.0, 40.0), lo=1.0, hi=100.0),
-        },
+        {**SDK_SPATIAL, **SDK_TEMPORAL},
     ),
     "bilateral": (
         lambda p: BilateralDenoiser(**p),
