@@ -10,7 +10,6 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 from conftest import endpoint, free_port, wait_until
@@ -19,7 +18,7 @@ from capture_service.calibration import BUILTIN_RIG
 from capture_service.client import CaptureClient
 from capture_service.config import default_mock_config
 from capture_service.denoise import SHIPPED_MODEL
-from capture_service.recording.format import RecordingReader
+from capture_service.recording.format import RecordingReader, encode_image
 from capture_service.service import CaptureService
 
 pytestmark = pytest.mark.slow
@@ -111,7 +110,8 @@ def test_a_frame_of_the_wrong_size_is_rejected_and_counted(tmp_path: Path):
         assert wait_until(lambda: service.status()["recorder"]["sets_written"] >= 12, 60)
     sets = list(RecordingReader(folder).sets())
     victim = sets[5]
-    cv2.imwrite(str(folder / victim.cameras["cam2"]["ir"]), np.zeros((180, 320), np.uint8))
+    small = encode_image(np.zeros((180, 320), np.uint8))  # in the recording's own format
+    (folder / victim.cameras["cam2"]["ir"]).write_bytes(small)
     out = subprocess.run(
         [sys.executable, "-m", "capture_service", "replay", str(folder), "--speed", "0",
          "--no-denoise", "--listen", endpoint(free_port())],

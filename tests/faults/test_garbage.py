@@ -236,7 +236,8 @@ def test_a_flood_of_garbage_on_every_key_stops_nothing(service_process, tmp_path
         def all_cameras_denoised() -> bool:
             while (m := den.get(timeout=0)) is not None:
                 seen.add(m.meta["camera"])
-            return seen == set(cams)
+            # the flood's own well-formed frames (a camera "x") may be among them
+            return set(cams) <= seen
 
         assert wait_until(all_cameras_denoised, 20), (seen, worker.output[-2000:])
         assert client.status(rig="mock")  # the control queryable still answers
