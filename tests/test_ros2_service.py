@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import threading
+from typing import Any
 
 import numpy as np
 import pytest
@@ -62,7 +63,16 @@ def test_the_service_publishes_ros2_images_of_its_native_frames(service_process)
                 msg = raw.get(timeout=0.2)
                 if isinstance(msg, ImageMessage):
                     native[(msg.meta["camera"], msg.meta["t_sync_ns"])] = msg.image.copy()
-            status = client.status("mock")[0]
+            # a window of a second or more: the status's counters move at its own pace
+            latest: dict[str, Any] = {}
+
+            def moved_on() -> bool:
+                latest.update(client.status("mock")[0])
+                counts = latest["cameras"]
+                return all(counts[c]["published"] - first["cameras"][c]["published"] >= 30 for c in counts)  # fmt: skip
+
+            assert wait_until(moved_on, 20), latest
+            status = latest
             with lock:
                 ros_last = dict(ros_counts)
         sub.undeclare()
