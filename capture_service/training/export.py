@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from capture_service.denoise.runtime import file_sha256
+from capture_service.denoise.runtime import ModelCard, file_sha256
 from capture_service.errors import UserError
 from capture_service.training.network import DenoiserNet, count_macs, count_parameters
 
@@ -143,14 +143,11 @@ def _from_onnx(path: Path) -> tuple[DenoiserNet, dict[str, Any]]:
     import onnx
     from onnx import numpy_helper
 
-    card_path = path.with_suffix(".json")
+    card = ModelCard.load(path).raw  # the runtime's reader: one reader of a model card
     try:
-        card = json.loads(card_path.read_text())
         graph = onnx.load(str(path)).graph
     except (OSError, ValueError) as exc:
-        raise UserError(
-            f"{path}: cannot read the model and its card {card_path.name} ({exc})"
-        ) from None
+        raise UserError(f"{path}: cannot read the model ({exc})") from None
     model = DenoiserNet(int(card["ndf"]), str(card.get("form", "direct")))
     weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
     state = model.state_dict()
