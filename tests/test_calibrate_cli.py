@@ -70,7 +70,7 @@ def test_calibrate_live_and_from_a_recording_recovers_the_mock_poses(service_pro
 
     live = tmp_path / "live.yaml"
     result = _cli("calibrate", "--board", SPEC, "--out", str(live), "--calibration", str(start),
-                  "--sets", "12", "--interval", "0.6", "--connect", ep)  # fmt: skip
+                  "--sets", "16", "--interval", "0.5", "--connect", ep)  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     assert "rms px" in result.stdout and f"wrote {live}" in result.stdout
     for name, (mm, deg) in _errors(live).items():
