@@ -37,7 +37,7 @@ from capture_service.denoise.regions import (
     paired_ratio_ci,
     region_masks,
 )
-from capture_service.denoise.stage import DepthDenoiser
+from capture_service.denoise.stage import DepthDenoiser, close_denoiser
 from capture_service.denoise.tuning import EdgeAwareMeanDenoiser, RealSenseDisparityChain
 from capture_service.sources.mock.worlds import TEST_FAMILIES, WorldRenderer
 
@@ -169,9 +169,7 @@ class Then:
 
     def close(self) -> None:
         for d in (self.first, self.second):
-            close = getattr(d, "close", None)
-            if callable(close):
-                close()
+            close_denoiser(d)
 
 
 class Memo:
@@ -279,9 +277,7 @@ def tune_widening(
             try:
                 s = score(d, views_, last_only=True)
             finally:
-                close = getattr(d, "close", None)
-                if callable(close):
-                    close()
+                close_denoiser(d)
             r = s.regions.summary(bootstrap=1)[objective]
             tried[key] = {"params": dict(p), "rmse_mm": r["rmse_mm"], "mae_mm": r["mae_mm"]}
         return tried[key]
@@ -406,9 +402,7 @@ def evaluate(
             try:
                 s = score(d, test)
             finally:
-                close = getattr(d, "close", None)
-                if callable(close):
-                    close()
+                close_denoiser(d)
             scores[name] = s
             raw_flicker = s.raw_flicker.mean_mm()
             flicker = s.flicker.mean_mm()
@@ -472,9 +466,7 @@ def real_frames(
             try:
                 est = d.denoise(depth, 0.001, path.name)
             finally:
-                close = getattr(d, "close", None)
-                if callable(close):
-                    close()
+                close_denoiser(d)
             c = real_frame_checks(est, depth, k)
             rows[name] = {
                 "plane_rms_mm": c["plane_fit"]["estimate_rms_mm"],

@@ -176,3 +176,11 @@ class DenoiseStage:
             "latency_ms_p50": percentile(latency, 50),
             "error_vs_truth": error_vs_truth,
         }
+
+
+def close_denoiser(denoiser: object) -> None:
+    """Close a denoiser that holds resources (the SDK filters' software devices); the others
+    have no close()."""
+    close = getattr(denoiser, "close", None)
+    if callable(close):
+        close()
