@@ -3,6 +3,7 @@ consistency across views, and hardware-sync timing."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 from capture_service.config import CameraConfig, ServiceConfig, default_mock_config
 from capture_service.sources.base import DeviceLost, DeviceUnavailable
-from capture_service.sources.mock.d415 import BASELINE_M, PRESETS
+from capture_service.sources.mock.d415 import BASELINE_M, PRESETS, D415DepthModel
 from capture_service.sources.mock.rig import MockRig
 
 
@@ -128,6 +129,31 @@ def test_occlusion_shadows_are_invalid_and_valid_edge_pixels_fly(rig):
     assert (valid & edge).sum() > 100
     assert off[valid & edge].mean() > 0.5
     assert off[valid & plain].mean() < 0.01  # while flat surfaces stay on their surface
+
+
+def _edges(z: np.ndarray) -> np.ndarray:
+    """Depth edges of clean depth `z` (m, 0 = none): the 3x3 neighbourhood spans over 4 %."""
+    h, w = z.shape
+    padded = np.pad(np.where(z > 0, z, np.nan), 1, mode="edge")
+    window = np.stack([padded[dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)])
+    return (z > 0) & (np.nanmax(window, 0) - np.nanmin(window, 0) > 0.04 * z)
+
+
+@pytest.mark.parametrize("edge_fly", [0.0, 0.5, 1.0])
+def test_edge_fly_is_the_share_of_surviving_edge_pixels_that_leave_their_surface(rig, edge_fly):
+    cam = rig.cameras[3]
+    clean, ir = cam._renderer.render(0.0)
+    preset = dataclasses.replace(PRESETS["high_accuracy"], edge_invalid=0.3, edge_fly=edge_fly)
+    intr = cam.info.intrinsics
+    model = D415DepthModel(intr.fx, intr.width, intr.height, preset)
+    depth, truth = model.apply(clean, ir.copy(), np.random.default_rng(7))
+    z, d = truth.astype(np.float64) / 1000.0, depth.astype(np.float64) / 1000.0
+    survivors = (d > 0) & _edges(z)
+    assert survivors.sum() > 1000
+    off = (np.abs(d - z) > 0.03 * z)[survivors].mean()
+    # a flying pixel lands uniformly between its surfaces, so a few of them land on one
+    expected = {0.0: (0.0, 0.03), 0.5: (0.3, 0.55), 1.0: (0.65, 1.0)}[edge_fly]
+    assert expected[0] <= off <= expected[1], off
 
 
 def test_ir_texture_is_the_same_surface_pattern_from_another_camera(rig):

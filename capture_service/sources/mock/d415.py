@@ -5,7 +5,8 @@ disparity domain: a roughly constant sub-pixel matching error, quantised to 1/32
 depth error that grows as z^2 * subpixel / (f * baseline). Matching fails (depth 0) where the
 right imager cannot see the point (occlusion shadows), across depth edges, and where the IR image
 lacks contrast: far away the projected dots fade, and the "high accuracy" preset rejects more
-low-confidence matches. Surviving edge pixels "fly" between foreground and background.
+low-confidence matches. Of the edge pixels that survive, some "fly" between foreground and
+background and the rest keep their own surface's depth.
 """
 
 from __future__ import annotations
@@ -34,12 +35,13 @@ class Preset:
 
     subpixel: float  # RMS disparity error, pixels
     contrast_threshold: float  # minimum local IR standard deviation (8-bit units) for a match
-    edge_invalid: float  # share of depth-edge pixels that come out invalid (the rest fly)
+    edge_invalid: float  # share of depth-edge pixels that come out invalid
     confidence_noise: float  # spatially correlated jitter of the confidence test
     baseline_m: float = BASELINE_M  # stereo baseline
     subpixel_steps: int = SUBPIXEL_STEPS  # disparity quantisation: 1/steps pixel
     correlated_share: float = 0.6  # share of the disparity error that is spatially correlated
     edge_span: float = 0.04  # a 3x3 depth span above this share of the depth is an edge
+    edge_fly: float = 1.0  # share of the surviving edge pixels that fly (the rest stay put)
 
 
 PRESETS: dict[str, Preset] = {
@@ -90,7 +92,7 @@ class D415DepthModel:
         _sensor(
             depth, ir, confident, corr, fine, uniform, self.fb, p.subpixel,
             p.edge_invalid, IR_NOISE_DN, p.subpixel_steps, p.correlated_share, p.edge_span,
-            noisy, truth,
+            p.edge_fly, noisy, truth,
         )  # fmt: skip
         return noisy, truth
 
@@ -193,6 +195,7 @@ def _sensor(
     subpixel_steps: int,
     correlated_share: float,
     edge_span: float,
+    edge_fly: float,
     out: npt.NDArray[np.uint16],
     truth: npt.NDArray[np.uint16],
 ) -> None:  # pragma: no cover - compiled
@@ -214,7 +217,10 @@ def _sensor(
     span_edge = f32(edge_span)
     sigma_ir = f32(ir_noise / 32.0)
     invalid_byte = f32(int(edge_invalid * 256.0))
-    inv_fly_range = f32(1.0) / max(f32(1.0), f32(256.0) - invalid_byte)
+    # a byte below invalid_byte: the edge pixel vanishes; below fly_byte: it flies; else it
+    # keeps its own disparity
+    fly_byte = invalid_byte + f32(int(edge_fly * (256.0 - invalid_byte)))
+    inv_fly_range = f32(1.0) / max(f32(1.0), fly_byte - invalid_byte)
     z_row = np.empty(w, np.float32)
     disp = np.empty(w, np.float32)
     valid = np.empty(w, np.bool_)
@@ -251,16 +257,16 @@ def _sensor(
         for x in range(w):
             near = min(col_min[x], min(col_min[x + 1], col_min[x + 2]))
             far = max(col_max[x], max(col_max[x + 1], col_max[x + 2]))
-            # depth edges (the 3x3 neighbourhood spans more than 4 % of the depth) either vanish
-            # or fly: land between the nearest and farthest surface around them
+            # depth edges (the 3x3 neighbourhood spans more than 4 % of the depth) vanish, fly
+            # (land between the nearest and farthest surface around them) or stay put
             span = far - near
             edge = span > span_edge * z_row[x]
             roll = f32(uniform[y, x])
-            flying = edge & (roll >= invalid_byte)
+            flying = edge & (roll >= invalid_byte) & (roll < fly_byte)
             d_fly = fb32 / (near + span * ((roll - invalid_byte) * inv_fly_range))
             d = d_fly if flying else disp[x]
             d_row[x] = d + sub_corr * corr[y, x] + sub_fine * f32(fine[0, y, x])
-            keep[x] = np.uint8(valid[x]) & np.uint8(flying | (not edge))
+            keep[x] = np.uint8(valid[x]) & np.uint8((not edge) | (roll >= invalid_byte))
         for x in range(w):
             d = np.floor(d_row[x] * steps + f32(0.5)) * inv_steps  # sub-pixel quantisation
             mm = min(f32(65535.0), mm_fb / max(d, f32(1e-3)) + f32(0.5))

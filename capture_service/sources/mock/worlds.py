@@ -276,6 +276,9 @@ def _train_noise(rng: np.random.Generator) -> tuple[Preset, Lighting]:
         confidence_noise=rng.uniform(1.5, 3.5),
         correlated_share=rng.uniform(0.1, 0.8),
         edge_span=rng.uniform(0.03, 0.06),
+        # a real D415 keeps many pixels on an edge line on their own surface: a network that
+        # only ever saw flying ones learns to move every edge pixel
+        edge_fly=rng.uniform(0.1, 1.0),
     )
     return preset, Lighting(rng.uniform(0.1, 0.3), rng.uniform(1.0, 2.2))
 
