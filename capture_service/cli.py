@@ -56,6 +56,16 @@ def _add_engine_flags(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_color_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--color", nargs="?", const="rgb", choices=["rgb", "ir", "both"],
+        help="colour for every camera: rgb (the default) the RGB camera on <camera>/color at "
+        "its config's size (640x360 unless cameras[].color says otherwise), ir the left "
+        "imager's colour mode (<camera>/ir in rgb8), both; off by default (it adds the "
+        "images' size to what is published and recorded)",
+    )  # fmt: skip
+
+
 def _add_pipeline_flags(p: argparse.ArgumentParser) -> None:
     """What the running service does with its sets: `run`'s and `replay`'s flags alike
     (`_apply_run_flags` reads them)."""
@@ -106,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="without --config: run every attached RealSense camera instead of the mock rig",
     )
     run.add_argument("--truth", action="store_true", help="mock rig: also publish the clean depth")
+    _add_color_flag(run)
     _add_pipeline_flags(run)
     run.set_defaults(handler=cmd_run)
 
@@ -180,6 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--max-gb", type=float, metavar="G", help="stop after G GB")
     record.add_argument("--min-free-gb", type=float, metavar="G", help="keep G GB free (1)")
     record.add_argument("--allow-partial", action="store_true", help="also sets missing a camera")
+    _add_color_flag(record)
     record.add_argument(
         "--codec", choices=["zstd", "png"],
         help="images of a new recording: zstd (format 2, the default) or png (format 1)",
@@ -478,8 +490,19 @@ def cmd_run(args: argparse.Namespace) -> int:
             log.info("running the %d attached RealSense cameras", len(config.cameras))
     if args.truth:
         config.mock.truth = True
+    _apply_color_flag(config, args)
     _apply_run_flags(config, args)
     return _run_service(config, args)
+
+
+def _apply_color_flag(config: Any, args: argparse.Namespace) -> None:
+    if getattr(args, "color", None) is not None:
+        from capture_service.config import enable_color
+
+        try:
+            enable_color(config, args.color)
+        except ValueError as exc:  # a camera whose colour mode the device lacks
+            raise UserError(f"--color: {exc}") from None
 
 
 def _apply_run_flags(config: Any, args: argparse.Namespace) -> None:
@@ -691,6 +714,7 @@ def _record_sets(args: argparse.Namespace) -> int:
     # training sets are raw: the denoiser stays off unless the config asks for it
     if args.config is None:
         config.denoiser.enabled = False
+    _apply_color_flag(config, args)
     return _run_service(config, args)
 
 

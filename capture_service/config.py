@@ -97,6 +97,56 @@ REALSENSE_MODES: tuple[tuple[int, int, int], ...] = (
 )
 
 
+# (width, height, fps) of the D415 RGB camera's RGB8 modes this service supports (its sets
+# pair one colour image with each depth frame, so the colour runs at the depth's rate)
+COLOR_MODES: tuple[tuple[int, int, int], ...] = (
+    (1920, 1080, 30),
+    (1280, 720, 30),
+    (960, 540, 30),
+    (960, 540, 60),
+    (848, 480, 30),
+    (848, 480, 60),
+    (640, 480, 30),
+    (640, 480, 60),
+    (640, 360, 30),
+    (640, 360, 60),
+    (424, 240, 30),
+    (424, 240, 60),
+)
+
+
+class ColorConfig(_Model):
+    """Colour of one camera (`run --color` turns it on for every camera). Off by default:
+    each colour stream adds the size of its images to what the rig publishes and records
+    (640x360 rgb8 is 1.5 times a 640x360 z16 depth frame, 1280x720 six times)."""
+
+    rgb: bool = Field(
+        False,
+        description="Stream the RGB camera (its own lens, about 69x42 degrees, about 15 mm "
+        "beside the left imager; rolling shutter, not triggered by the rig's sync) as "
+        "<camera>/color, each image paired with the depth frame nearest in time.",
+    )
+    width: int = Field(640, gt=0, le=4096, description="The RGB camera's image width.")
+    height: int = Field(360, gt=0, le=4096, description="The RGB camera's image height.")
+    align: bool = Field(
+        False,
+        description="Publish the RGB camera's image registered to depth (pixel for pixel, "
+        "at the depth's size; 0 where depth is invalid) instead of as it was taken.",
+    )
+    ir_rgb: bool = Field(
+        False,
+        description="Run the left imager in its colour (RGB8) infrared mode, as the paper's "
+        "data was captured: <camera>/ir is then rgb8, pixel-aligned and hardware-synced "
+        "with depth (realsense-ros calls it infra_rgb).",
+    )
+    max_offset_ms: float | None = Field(
+        None,
+        gt=0,
+        description="A colour image further than this from its depth frame is not paired "
+        "with it (the frame goes without colour, counted). Default: half a period.",
+    )
+
+
 class RealSenseCameraConfig(_Model):
     """Device settings of one RealSense camera (backend realsense or realsense-playback)."""
 
@@ -141,11 +191,26 @@ class CameraConfig(_Model):
     preset: Literal["high_accuracy", "default", "high_density"] = Field(
         "high_accuracy", description="D415 visual preset."
     )
+    color: ColorConfig = Field(default_factory=ColorConfig)
     mock: MockCameraConfig = Field(default_factory=MockCameraConfig)
     realsense: RealSenseCameraConfig = Field(default_factory=RealSenseCameraConfig)
 
     @model_validator(mode="after")
     def _check_backend(self) -> CameraConfig:
+        color = self.color
+        if color.align and not color.rgb:
+            raise ValueError(
+                f"camera {self.name}: color.align registers the RGB camera to depth; turn "
+                "color.rgb on too, or remove color.align"
+            )
+        color_mode = (color.width, color.height, self.fps)
+        if color.rgb and self.backend == "realsense" and color_mode not in COLOR_MODES:
+            allowed = ", ".join(f"{w}x{h}@{f}" for w, h, f in COLOR_MODES if f == self.fps)
+            raise ValueError(
+                f"camera {self.name}: color {color.width}x{color.height}@{self.fps} is not an "
+                f"RGB mode of the D415 at the depth's {self.fps} fps; use one of "
+                f"{allowed or 'none: run depth at 30 or 60 fps'}"
+            )
         mode = (self.width, self.height, self.fps)
         if self.backend == "realsense" and mode not in REALSENSE_MODES:
             allowed = ", ".join(f"{w}x{h}@{f}" for w, h, f in REALSENSE_MODES)
@@ -424,6 +489,27 @@ class ServiceConfig(_Model):
     def deadline_ns(self) -> int:
         ms = self.sync.deadline_ms
         return int(ms * 1e6) if ms is not None else int(1.5e9 / self.fps)
+
+
+def enable_color(config: ServiceConfig, mode: str) -> None:
+    """`run --color MODE`: rgb turns the RGB camera on for every camera, ir the left imager's
+    colour mode, both both; each camera keeps its own colour size and alignment. Raises
+    ValueError naming a camera whose device has no such mode."""
+    if mode not in ("rgb", "ir", "both"):
+        raise ValueError(f"colour mode {mode!r} is not rgb, ir or both")
+    cameras = []
+    for cam in config.cameras:
+        color = cam.color.model_copy(
+            update={
+                "rgb": cam.color.rgb or mode in ("rgb", "both"),
+                "ir_rgb": cam.color.ir_rgb or mode in ("ir", "both"),
+            }
+        )
+        try:
+            cameras.append(CameraConfig.model_validate(cam.model_dump() | {"color": color.model_dump()}))  # fmt: skip
+        except ValidationError as exc:
+            raise ValueError(exc.errors()[0]["msg"].removeprefix("Value error, ")) from None
+    config.cameras = cameras
 
 
 def _mock_cameras(num_cameras: int = 4) -> list[dict[str, str]]:

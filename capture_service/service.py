@@ -514,14 +514,20 @@ class CaptureService:
         cam = self._camera_configs.get(frame.camera)
         if cam is None:
             return f"from a camera the config does not name ({frame.camera!r})"
-        want = (cam.height, cam.width)
-        images = [("depth", frame.depth, np.uint16), ("ir", frame.ir, np.uint8)]
+        want: tuple[int, ...] = (cam.height, cam.width)
+        ir_shape = (*want, 3) if cam.color.ir_rgb else want
+        images = [("depth", frame.depth, np.uint16, want), ("ir", frame.ir, np.uint8, ir_shape)]
         if frame.truth is not None:
-            images.append(("truth", frame.truth, np.uint16))
-        for name, img, dtype in images:
-            if not isinstance(img, np.ndarray) or img.dtype != dtype or img.shape != want:
+            images.append(("truth", frame.truth, np.uint16, want))
+        if frame.color is not None:
+            if not cam.color.rgb:
+                return "it carries a colour image, and the camera's colour is off"
+            size = want if cam.color.align else (cam.color.height, cam.color.width)
+            images.append(("color", frame.color.image, np.uint8, (*size, 3)))
+        for name, img, dtype, shape in images:
+            if not isinstance(img, np.ndarray) or img.dtype != dtype or img.shape != shape:
                 got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__  # fmt: skip
-                return f"{name} is {got}, the camera's mode is {np.dtype(dtype)} {want}"
+                return f"{name} is {got}, the camera's mode is {np.dtype(dtype)} {shape}"
         return None
 
     def _check_sync(self) -> None:

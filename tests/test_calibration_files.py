@@ -102,4 +102,5 @@ def test_the_service_refuses_a_bad_calibration_in_one_line_and_names_the_file(tm
     assert out.returncode == 2, out.stderr[-2000:]
     errors = [ln for ln in out.stderr.splitlines() if "error:" in ln]
     assert len(errors) == 1 and "Traceback" not in out.stderr
-    assert f"{calib}:14: camera cam0: T_rig_camera's rotation is not orthonormal" in errors[0]
+    line = text.splitlines().index("    T_rig_camera:") + 1  # cam0's
+    assert f"{calib}:{line}: camera cam0: T_rig_camera's rotation is not orthonormal" in errors[0]

@@ -1,7 +1,9 @@
-"""Per-camera rendering of the mock scene: clean depth and the infrared image."""
+"""Per-camera rendering of the mock scene: clean depth, the infrared image, and colour."""
 
 from __future__ import annotations
 
+import functools
+import itertools
 from typing import TYPE_CHECKING
 
 import cv2
@@ -93,9 +95,118 @@ class CameraRenderer:
             self.board.draw(t, k, self.R, self.origin, depth, ir, dots)
         _draw_shapes(
             self.R, self.origin, k.fx, k.fy, k.cx, k.cy, shape_table(self.scene.primitives(t)),
-            depth, ir, dots, PROJECTOR_POS, _TEX / _TEX_SPAN,
+            depth, ir[None], dots, PROJECTOR_POS, _TEX / _TEX_SPAN, 0, k.height,
         )  # fmt: skip
         return depth, ir
+
+
+COLOR_GAIN = 1.9  # the RGB camera's exposure against the IR image's (auto exposure, room light)
+COLOR_GAMMA = 1 / 2.2  # the RGB camera's output is gamma-encoded; the IR image is linear
+COLOR_NOISE_DN = 1.2  # read noise of the colour images (8-bit units, one sigma)
+RGB_READOUT_S = 0.016  # rolling shutter: first to last row of the RGB camera (a model value)
+RGB_BANDS = 8  # rows are rendered in this many bands, each at its own time
+
+
+class ColorRenderer:
+    """One camera's view of the scene in colour (the RGB albedo under the room's light).
+
+    Two sensors of a D415 see colour: the RGB camera (`emitter=False`: its IR-cut filter keeps
+    the projector's dots out; rolling shutter, `readout_s` from the first row to the last, so
+    a moving shape is sheared) and the left imager in its RGB8 mode (`emitter=True`, its own
+    lens and pose, so pixel-aligned with depth; the dots show, as they do in its IR image).
+    The moving shapes are drawn with the infrared image's compiled kernels, once per colour
+    channel (and per band of rows for the rolling shutter).
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        intrinsics: Intrinsics,
+        T_rig_camera: npt.NDArray[np.float64],
+        board: MockBoard | None = None,
+        emitter: bool = False,
+        readout_s: float = 0.0,
+        gain: float = COLOR_GAIN,
+        gamma: float = COLOR_GAMMA,
+    ) -> None:
+        self.scene = scene
+        self.board = board
+        self.emitter = emitter
+        self.readout_s = readout_s
+        self.gain = gain
+        self.intrinsics = intrinsics
+        self.origin = T_rig_camera[:3, 3].copy()
+        self.R = T_rig_camera[:3, :3].copy()
+        h, w = intrinsics.height, intrinsics.width
+        bands = RGB_BANDS if readout_s > 0 else 1
+        edges = np.linspace(0, h, bands + 1).round().astype(int)
+        self.bands = [(int(a), int(b)) for a, b in itertools.pairwise(edges) if b > a]
+        xs = (np.arange(w, dtype=np.float32) - intrinsics.cx) / intrinsics.fx
+        ys = (np.arange(h, dtype=np.float32) - intrinsics.cy) / intrinsics.fy
+        rays_cam = np.stack(
+            np.broadcast_arrays(xs[None, :], ys[:, None], np.ones((1, 1), np.float32)), -1
+        )
+        ray_norm = np.linalg.norm(rays_cam, axis=-1).astype(np.float32)  # (H, W)
+        dirs = (rays_cam / ray_norm[..., None]) @ self.R.T.astype(np.float32)  # (H, W, 3)
+        dist, albedo, cos = scene.cast_static_colour(self.origin, dirs)  # albedo (H, W, 3)
+        self.static_depth = to_millimetres(dist / ray_norm)  # (H, W) uint16
+        points = self.origin.astype(np.float32) + dirs * dist[..., None]
+        dots = dot_pattern(points) if emitter else np.zeros_like(dist)
+        falloff = 1.0 / (1.0 + np.square(dist / EMITTER_RANGE_M))
+        # the same light as `_cast` shades the moving shapes with, the exposure in the albedo
+        light = IR_GAIN * (
+            AMBIENT_IR * (0.4 + 0.6 * cos) + 1.6 * dots * falloff * (0.3 + 0.7 * cos)
+        )  # (H, W)
+        linear = np.clip(albedo * (gain * light)[..., None], 0.0, 1.0)  # (H, W, 3)
+        self.static_rgb = cv2.convertScaleAbs(linear, alpha=255.0)  # (H, W, 3) uint8
+        self._lut = (255.0 * (np.arange(256) / 255.0) ** gamma + 0.5).astype(np.uint8)
+
+    def render(self, t: float, rng: np.random.Generator | None = None) -> U8:
+        """The colour image `(H, W, 3)` RGB whose first row was exposed at time t (and row y
+        at t + readout_s * y / H); with `rng`, the sensor's read noise is added."""
+        image: U8 = self.static_rgb.copy()  # (H, W, 3)
+        planes = image.transpose(2, 0, 1)  # (3, H, W), a view: the kernels write the image
+        k = self.intrinsics
+        dots = _dot_texture() if self.emitter else NO_DOTS
+        h = k.height
+        base = self.static_depth  # what the moving shapes must be nearer than
+        if self.board is not None:  # drawn at the frame's start time, in every channel
+            for c in range(3):
+                base = self.static_depth.copy()
+                self.board.draw(t, k, self.R, self.origin, base, planes[c], dots)
+        depth = base.copy()
+        for y0, y1 in self.bands:
+            t_band = t + self.readout_s * (y0 + y1) / (2 * h)
+            prims = self.scene.primitives(t_band)
+            grey = shape_table(prims)
+            tints = np.array([p.tint for p in prims], np.float64).reshape(-1, 3)
+            # one albedo column per channel: the grey albedo, tinted, times the exposure
+            table = np.concatenate([grey[:, :7], grey[:, 7:8] * self.gain * tints], axis=1)
+            _draw_shapes(
+                self.R, self.origin, k.fx, k.fy, k.cx, k.cy, table, depth, planes, dots,
+                PROJECTOR_POS, _TEX / _TEX_SPAN, y0, y1,
+            )  # fmt: skip
+        if rng is not None:
+            add_read_noise(image, rng)
+        return np.asarray(cv2.LUT(image, self._lut), dtype=np.uint8)
+
+
+@functools.cache
+def _noise_pool() -> tuple[U8, U8]:
+    """Read noise drawn once (the positive and the negative part, for saturating adds)."""
+    noise = np.random.default_rng(0xC010).normal(0, COLOR_NOISE_DN, 1 << 22).round()
+    return np.clip(noise, 0, 255).astype(np.uint8), np.clip(-noise, 0, 255).astype(np.uint8)
+
+
+def add_read_noise(image: U8, rng: np.random.Generator) -> None:
+    """Add the imager's read noise to an 8-bit image in place (saturating)."""
+    up, down = _noise_pool()
+    n = image.size
+    start = int(rng.integers(0, up.size - n)) if n < up.size else 0
+    flat = image.reshape(-1)
+    m = min(n, up.size - start)
+    cv2.add(flat[:m], up[start : start + m], dst=flat[:m])
+    cv2.subtract(flat[:m], down[start : start + m], dst=flat[:m])
 
 
 def shape_table(prims: list[Primitive]) -> npt.NDArray[np.float64]:
@@ -128,17 +239,20 @@ def _draw_shapes(
     cy: float,
     shapes: npt.NDArray[np.float64],
     depth: U16,
-    ir: U8,
+    planes: npt.NDArray[np.uint8],
     tex: F32,
     projector: npt.NDArray[np.float64],
     tex_scale: float,
+    row0: int,
+    row1: int,
 ) -> None:  # pragma: no cover - compiled
-    """Draw the moving shapes (rows of `shape_table`) into `depth` (mm) and `ir`, where they
-    are nearer than what is there."""
+    """Draw the moving shapes (rows of `shape_table`, one albedo column per plane) into
+    `depth` (mm) and `planes` `(C, H, W)` (the IR image, or the three colour channels), where
+    they are nearer than what is there, in image rows row0 to row1 only."""
     h, w = depth.shape
     for s in range(shapes.shape[0]):
         a, b = shapes[s, 0:3], shapes[s, 3:6]
-        radius, albedo = shapes[s, 6], shapes[s, 7]
+        radius, albedo = shapes[s, 6], shapes[s, 7:]
         x0, y0, x1, y1 = _sphere_box(R, origin, fx, fy, cx, cy, w, h, a, radius)
         if (a != b).any():  # a capsule: the box around both end spheres
             bx0, by0, bx1, by1 = _sphere_box(R, origin, fx, fy, cx, cy, w, h, b, radius)
@@ -148,11 +262,12 @@ def _draw_shapes(
                 x0, y0, x1, y1 = 0, 0, w, h
             else:
                 x0, y0, x1, y1 = min(x0, bx0), min(y0, by0), max(x1, bx1), max(y1, by1)
-        if x0 >= x1:
+        y0, y1 = max(y0, row0), min(y1, row1)
+        if x0 >= x1 or y0 >= y1:
             continue
         _cast(
-            R, origin, fx, fy, cx, cy, a, b, radius, albedo, x0, y0, x1, y1, depth, ir, tex,
-            projector, tex_scale,
+            R, origin, fx, fy, cx, cy, a, b, radius, albedo, x0, y0, x1, y1, depth, planes,
+            tex, projector, tex_scale,
         )  # fmt: skip
 
 
@@ -228,19 +343,20 @@ def _cast(
     a: npt.NDArray[np.float64],
     b: npt.NDArray[np.float64],
     radius: float,
-    albedo: float,
+    albedo: npt.NDArray[np.float64],
     x0: int,
     y0: int,
     x1: int,
     y1: int,
     depth: U16,
-    ir: U8,
+    planes: npt.NDArray[np.uint8],
     tex: F32,
     projector: npt.NDArray[np.float64],
     tex_scale: float,
 ) -> None:  # pragma: no cover - compiled
     """Cast the rays of the box at a capsule from a to b (a sphere when a == b) and draw what is
-    nearer than the current depth into `depth` (mm) and `ir` (same shading as `_shade`).
+    nearer than the current depth into `depth` (mm) and each of `planes` with its albedo
+    (same shading as `_shade`).
 
     Two passes per row: a branch-free one that vectorises finds where each ray first hits the
     shape; a second one shades only the pixels that are hit and nearer."""
@@ -324,4 +440,5 @@ def _cast(
             light = IR_GAIN * (
                 AMBIENT_IR * (0.4 + 0.6 * cos) + 1.6 * dots * falloff * (0.3 + 0.7 * cos)
             )
-            ir[y, x] = np.uint8(min(255.0, 255.0 * albedo * light + 0.5))
+            for c in range(planes.shape[0]):
+                planes[c, y, x] = np.uint8(min(255.0, 255.0 * albedo[c] * light + 0.5))

@@ -7,6 +7,12 @@ drift apart; free-running cameras (`none`) run at their own slightly different r
 
 Every random choice of frame j of camera i comes from a generator seeded by (seed, i, j), so a
 frame's pixels, timing jitter and faults are reproducible from the seed alone.
+
+With colour on (`cameras[].color`), each camera also has its RGB camera: its own lens and pose
+from the calibration, rolling shutter, and a free-running frame clock of the camera's own rate
+and a phase of its own, so it is not in step with the sync pulse; each depth frame is paired
+with the RGB frame that started nearest to it (each RGB frame once at most). The left imager's
+colour mode renders the depth camera's own view in colour, in step with depth.
 """
 
 from __future__ import annotations
@@ -22,12 +28,18 @@ import numpy.typing as npt
 
 from capture_service.calibration import CameraCalibration, load_rig_calibration
 from capture_service.calibration.charuco import BoardSpec
+from capture_service.color import DepthToColor
 from capture_service.config import CameraConfig, ServiceConfig
-from capture_service.frames import CameraInfo, Frame
+from capture_service.frames import CameraInfo, ColorFrame, ColorInfo, Frame
 from capture_service.sources.base import CameraSource, DeviceLost, DeviceUnavailable, GlobalClock
 from capture_service.sources.mock.board import MockBoard
 from capture_service.sources.mock.d415 import D415DepthModel
-from capture_service.sources.mock.render import CameraRenderer
+from capture_service.sources.mock.render import (
+    RGB_READOUT_S,
+    CameraRenderer,
+    ColorRenderer,
+    add_read_noise,
+)
 from capture_service.sources.mock.scene import Scene
 
 log = logging.getLogger(__name__)
@@ -43,15 +55,25 @@ RENDER_BATCH = 6  # frames rendered ahead per camera, in one go
 
 
 @dataclass(frozen=True)
+class MockColor:
+    """The RGB camera's frame k paired with a depth frame."""
+
+    image: npt.NDArray[np.uint8]  # (H, W, 3), the depth's size when aligned
+    k: int  # the RGB camera's frame number
+    t_capture_ns: int  # start of its exposure (first row), host monotonic clock
+
+
+@dataclass(frozen=True)
 class MockFrame:
     """What a mock camera captures for trigger j, before delivery."""
 
     depth: npt.NDArray[np.uint16]  # (H, W) z16 millimetres
-    ir: npt.NDArray[np.uint8]  # (H, W)
+    ir: npt.NDArray[np.uint8]  # (H, W), or (H, W, 3) in the left imager's colour mode
     truth: npt.NDArray[np.uint16]  # (H, W) clean depth, millimetres
     t_capture_ns: int  # true trigger time, host monotonic clock
     dropped: bool  # lost on the link
     late_ns: int  # extra delivery delay
+    color: MockColor | None = None  # the RGB camera's frame nearest in time, if any
 
 
 class MockRig:
@@ -200,6 +222,26 @@ class MockCamera(CameraSource):
         )
         self.phase_ns = float(clock_rng.uniform(0, rig.period_ns))  # free-running start offset
         intr = calib.intrinsics.scaled(config.width, config.height)
+        color = config.color
+        color_info = None
+        if color.rgb:
+            # the RGB camera's frame clock: the camera's own rate, a phase of its own
+            color_rng = np.random.default_rng([rig.seed, index, 0xC0102])
+            self.color_phase_ns = float(color_rng.uniform(0, rig.period_ns))
+            color_info = ColorInfo(
+                width=color.width,
+                height=color.height,
+                fps=config.fps,
+                intrinsics=calib.color.intrinsics.scaled(color.width, color.height),
+                T_color_depth=calib.color.T_color_depth,
+                aligned=color.align,
+                genlocked=False,
+                readout_ms=RGB_READOUT_S * 1e3,
+            )
+        max_offset_ms = color.max_offset_ms
+        self.color_max_offset_ns = (
+            int(max_offset_ms * 1e6) if max_offset_ms is not None else int(rig.period_ns / 2)
+        )
         self.info = CameraInfo(
             name=config.name,
             serial=config.serial,
@@ -213,8 +255,13 @@ class MockCamera(CameraSource):
             firmware=calib.firmware,
             backend="mock",
             calibration=rig.calibration.source,
+            color=color_info,
+            ir_format="rgb8" if color.ir_rgb else "y8",
         )
         self._renderer: CameraRenderer | None = None
+        self._color_renderer: ColorRenderer | None = None  # the RGB camera
+        self._ir_color_renderer: ColorRenderer | None = None  # the left imager in colour
+        self._align: DepthToColor | None = None
         self._model: D415DepthModel | None = None
         self._interrupt = threading.Event()
         self._rendered: dict[int, MockFrame] = {}  # by trigger index, filled by the rig's renderer
@@ -261,6 +308,22 @@ class MockCamera(CameraSource):
             self.rig.scene, intr, self.info.T_rig_camera, board=board, emitter=board is None
         )
         self._model = D415DepthModel(intr.fx, intr.width, intr.height, self.config.preset)
+        color = self.info.color
+        if color is not None:
+            # the RGB camera's pose in the rig: T_rig_color = T_rig_depth @ T_depth_color
+            T_rig_color = self.info.T_rig_camera @ np.linalg.inv(color.T_color_depth)
+            self._color_renderer = ColorRenderer(
+                self.rig.scene, color.intrinsics, T_rig_color, board=board,
+                emitter=False, readout_s=color.readout_ms / 1e3,
+            )  # fmt: skip
+            if color.aligned:
+                self._align = DepthToColor(intr, color.intrinsics, color.T_color_depth)
+        if self.info.ir_format == "rgb8":
+            # the left imager itself: the depth's lens and pose, its IR exposure, the dots
+            self._ir_color_renderer = ColorRenderer(
+                self.rig.scene, intr, self.info.T_rig_camera, board=board,
+                emitter=board is None, gain=1.0, gamma=1.0,
+            )  # fmt: skip
         self.capture(0)  # compiles the kernels on first use
 
     def board_pose(self, j: int) -> npt.NDArray[np.float64] | None:
@@ -278,12 +341,47 @@ class MockCamera(CameraSource):
         rng = np.random.default_rng([self.rig.seed, self.index, j])
         jitter = rng.normal(0, TRIGGER_JITTER_NS) if self.config.sync_role == "slave" else 0.0
         t_capture = self.trigger_time_ns(j) + int(jitter)
-        clean, ir = renderer.render(self.rig.scene_time_s(self.trigger_time_ns(j)))
+        scene_t = self.rig.scene_time_s(self.trigger_time_ns(j))
+        clean, ir = renderer.render(scene_t)
         depth, truth = model.apply(clean, ir, rng)
         faults = self.config.mock
         dropped = bool(rng.random() < faults.drop_probability)
         late = int(faults.late_ms * 1e6) if rng.random() < faults.late_probability else 0
-        return MockFrame(depth, ir, truth, t_capture, dropped, late)
+        # colour after every draw the depth makes: turning colour on changes no depth pixel
+        if self._ir_color_renderer is not None:
+            ir = self._ir_color_renderer.render(scene_t)
+            add_read_noise(ir, np.random.default_rng([self.rig.seed, self.index, j, 0x1C0]))
+        color = self._capture_color(j, depth)
+        return MockFrame(depth, ir, truth, t_capture, dropped, late, color)
+
+    def color_time_ns(self, k: int) -> int:
+        """Start of exposure (first row) of the RGB camera's frame k, host monotonic clock:
+        it free-runs at the camera's own clock rate, from a phase of its own."""
+        return self.rig.start_ns + round(self.color_phase_ns + k * self.rig.period_ns * (1 + self.drift))  # fmt: skip
+
+    def _nearest_color(self, j: int) -> int:
+        """The RGB frame that started nearest to depth trigger j."""
+        t = self.trigger_time_ns(j) - self.rig.start_ns - self.color_phase_ns
+        return round(t / (self.rig.period_ns * (1 + self.drift)))
+
+    def _capture_color(self, j: int, depth: npt.NDArray[np.uint16]) -> MockColor | None:
+        """The RGB frame paired with depth frame j: the nearest in time, unless the previous
+        depth frame took it already (their clocks slide apart) or it is further than
+        color.max_offset_ms (then frame j goes without colour)."""
+        renderer = self._color_renderer
+        if renderer is None:
+            return None
+        k = self._nearest_color(j)
+        t_color = self.color_time_ns(k)
+        if k < 0 or (j > 0 and self._nearest_color(j - 1) == k):
+            return None
+        if abs(t_color - self.trigger_time_ns(j)) > self.color_max_offset_ns:
+            return None
+        rng = np.random.default_rng([self.rig.seed, self.index, k, 0xC0105])
+        image = renderer.render(self.rig.scene_time_s(t_color), rng)
+        if self._align is not None:
+            image = self._align.align(depth, DEPTH_SCALE, image)
+        return MockColor(image, k, t_color)
 
     def wants_render(self) -> bool:
         """Whether the renderer should start a batch: at most one rendered frame is left."""
@@ -380,6 +478,18 @@ class MockCamera(CameraSource):
             # clock mapping, just as it would not on real hardware
             t_host = self.rig.wall_ns(arrival)
             t_device = self._device_time_ns(shot.t_capture_ns)
+            t_global = self._clock.to_host(t_device, t_host)
+            color = None
+            if shot.color is not None:
+                # the same device clock stamps both sensors' frames
+                t_color = self._device_time_ns(shot.color.t_capture_ns)
+                color = ColorFrame(
+                    image=shot.color.image,
+                    frame_number=shot.color.k,
+                    t_device_ns=t_color,
+                    t_global_ns=t_global + t_color - t_device,
+                    offset_ns=t_color - t_device,
+                )
             return Frame(
                 camera=self.name,
                 serial=self.config.serial,
@@ -388,10 +498,11 @@ class MockCamera(CameraSource):
                 depth_scale=DEPTH_SCALE,
                 frame_number=j - self._first_j if self._epoch > 1 else j,
                 t_device_ns=t_device,
-                t_global_ns=self._clock.to_host(t_device, t_host),
+                t_global_ns=t_global,
                 t_host_ns=t_host,
                 intrinsics=self.info.intrinsics,
                 truth=shot.truth,  # always: the live denoising error is measured against it
+                color=color,
             )
 
     def disconnect(self) -> None:

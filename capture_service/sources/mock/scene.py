@@ -6,6 +6,8 @@ frame only the moving shapes are cast, inside their screen bounding boxes.
 
 Surface texture and the emitters' dot pattern are functions of the 3D surface point, so a point
 looks the same from every camera: the property the self-supervised photometric loss relies on.
+Every surface also has a colour (`tint`, an RGB factor of luminance 1 on its grey albedo) for
+the RGB camera and the left imager's colour mode; the infrared image is the grey albedo alone.
 """
 
 from __future__ import annotations
@@ -31,12 +33,37 @@ BOXES: tuple[tuple[tuple[float, float, float], tuple[float, float, float], float
     ((-2.5, 1.2, 0.0), (-2.1, 2.4, 0.45), 0.6),  # bench
 )
 
+Tint = tuple[float, float, float]
+
+
+def tint(r: float, g: float, b: float) -> Tint:
+    """An RGB colour scaled to luminance 1 (Rec. 709 weights): it colours a grey albedo
+    without making it brighter or darker."""
+    y = 0.2126 * r + 0.7152 * g + 0.0722 * b
+    return (r / y, g / y, b / y)
+
+
+GREY: Tint = (1.0, 1.0, 1.0)
+BOX_TINTS: tuple[Tint, ...] = (
+    tint(0.62, 0.42, 0.25),  # table: oak
+    tint(0.35, 0.55, 0.30),  # crate: green
+    tint(0.40, 0.48, 0.62),  # cabinet: blue-grey
+    tint(0.70, 0.25, 0.20),  # bench: red
+)
+FLOOR_TINT = tint(0.72, 0.58, 0.42)  # wooden tiles
+WALL_TINT = tint(0.95, 0.92, 0.85)  # warm white plaster
+BALLOON_TINTS: tuple[Tint, ...] = (tint(0.9, 0.2, 0.2), tint(0.95, 0.8, 0.2), tint(0.2, 0.6, 0.9))
+SKIN_TINT = tint(0.85, 0.62, 0.5)
+SHIRT_TINT = tint(0.25, 0.4, 0.75)
+TROUSERS_TINT = tint(0.3, 0.3, 0.38)
+
 
 @dataclass(frozen=True)
 class Sphere:
     center: npt.NDArray[np.float64]  # (3,)
     radius: float
     albedo: float
+    tint: Tint = GREY
 
 
 @dataclass(frozen=True)
@@ -45,6 +72,7 @@ class Capsule:
     b: npt.NDArray[np.float64]  # (3,) segment end
     radius: float
     albedo: float
+    tint: Tint = GREY
 
 
 Primitive = Sphere | Capsule
@@ -153,6 +181,35 @@ class Scene:
 
         Returns the ray distance `(H, W)`, the albedo `(H, W)` and the cosine of incidence `(H, W)`.
         """
+        dist, albedo, cos, _ = Scene._cast_static(origin, dirs)
+        return dist, albedo, cos
+
+    @staticmethod
+    def cast_static_colour(origin: npt.NDArray[np.float64], dirs: F32) -> tuple[F32, F32, F32]:
+        """As `cast_static`, with the albedo in colour: `(H, W, 3)` RGB, the grey albedo times
+        each surface's tint (a poster's print has its own colours)."""
+        dist, albedo, cos, (box, normal_axis, points) = Scene._cast_static(origin, dirs)
+        tints = np.empty((*dist.shape, 3), np.float32)
+        tints[:] = np.where((normal_axis == 2)[..., None], FLOOR_TINT, WALL_TINT)
+        for i, box_tint in enumerate(BOX_TINTS):
+            tints[box == i] = box_tint
+        x, z = points[..., 0], points[..., 2]
+        poster = (box < 0) & (normal_axis == 1) & (np.abs(x - 0.3) < 0.6) & (np.abs(z - 1.5) < 0.45)
+        if poster.any():
+            u, v = x[poster] * 8, z[poster] * 8
+            hue = np.stack(
+                [_value_noise(u, v, 4), _value_noise(u, v, 5), _value_noise(u, v, 6)], -1
+            )
+            hue = 0.15 + hue
+            y = hue @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+            tints[poster] = hue / y[:, None]
+        return dist, (albedo[..., None] * tints).astype(np.float32), cos
+
+    @staticmethod
+    def _cast_static(
+        origin: npt.NDArray[np.float64], dirs: F32
+    ) -> tuple[F32, F32, F32, tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], F32]]:
+        """dist, grey albedo, cos, and per ray (the box hit or -1, the normal axis, the point)."""
         o = origin.astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = 1.0 / dirs
@@ -168,7 +225,8 @@ class Scene:
         normal_axis = axis
         box_albedo = np.zeros(dist.shape, np.float32)
         hit_box = np.zeros(dist.shape, bool)
-        for lo, hi, box_value in BOXES:
+        box_index = np.full(dist.shape, -1, np.int64)
+        for index, (lo, hi, box_value) in enumerate(BOXES):
             lo_a, hi_a = np.array(lo, np.float32), np.array(hi, np.float32)
             with np.errstate(divide="ignore", invalid="ignore"):
                 t1, t2 = (lo_a - o) * inv, (hi_a - o) * inv
@@ -180,12 +238,18 @@ class Scene:
             dist = np.where(hit, t_near, dist)
             normal_axis = np.where(hit, near_axis, normal_axis)
             box_albedo = np.where(hit, box_value, box_albedo)
+            box_index = np.where(hit, index, box_index)
             hit_box |= hit
         points = o + dirs * dist[..., None]
         cos = np.abs(np.take_along_axis(dirs, normal_axis[..., None], axis=-1)[..., 0])
         stripes = 0.85 + 0.15 * np.sign(np.sin(points[..., 2] * 40.0))
         albedo = np.where(hit_box, box_albedo * stripes, Scene._room_albedo(points, normal_axis))
-        return dist.astype(np.float32), albedo.astype(np.float32), cos.astype(np.float32)
+        return (
+            dist.astype(np.float32),
+            albedo.astype(np.float32),
+            cos.astype(np.float32),
+            (box_index, normal_axis, points),
+        )
 
     @staticmethod
     def _room_albedo(points: F32, normal_axis: npt.NDArray[np.int64]) -> F32:
@@ -203,9 +267,9 @@ class Scene:
 
     def primitives(self, t: float) -> list[Primitive]:
         prims: list[Primitive] = []
-        for b in self._balloons:
+        for i, b in enumerate(self._balloons):
             c = b.centre + b.amp * np.sin(2 * math.pi * b.freq * t + b.phase)
-            prims.append(Sphere(c, b.radius, b.albedo))
+            prims.append(Sphere(c, b.radius, b.albedo, BALLOON_TINTS[i % len(BALLOON_TINTS)]))
         prims.extend(self._person(t))
         return prims
 
@@ -216,12 +280,15 @@ class Scene:
         swing = 0.45 * math.sin(2 * math.pi * 0.8 * t)  # radians-ish: forward/back along y
         hip, shoulder = base + [0, 0, 0.92], base + [0, 0, 1.42]
         parts: list[Primitive] = [
-            Sphere(base + [0, 0, 1.64], 0.11, 0.6),  # head
-            Capsule(base + [0, 0, 0.95], base + [0, 0, 1.38], 0.17, 0.4),  # torso
+            Sphere(base + [0, 0, 1.64], 0.11, 0.6, SKIN_TINT),  # head
+            Capsule(base + [0, 0, 0.95], base + [0, 0, 1.38], 0.17, 0.4, SHIRT_TINT),  # torso
         ]
         for sgn in (-1.0, 1.0):
             h = hip + [sgn * 0.1, 0, 0]
-            parts.append(Capsule(h, h + [0, 0.35 * sgn * swing, -0.84], 0.075, 0.35))  # leg
+            leg_end = h + [0, 0.35 * sgn * swing, -0.84]
+            parts.append(Capsule(h, leg_end, 0.075, 0.35, TROUSERS_TINT))  # leg
             s = shoulder + [sgn * 0.24, 0, 0]
-            parts.append(Capsule(s, s + [0, -0.4 * sgn * swing, -0.62], 0.05, 0.55))  # arm
+            parts.append(
+                Capsule(s, s + [0, -0.4 * sgn * swing, -0.62], 0.05, 0.55, SKIN_TINT)
+            )  # arm
         return parts
