@@ -87,7 +87,32 @@ class StatusCollector(Collector):
             "From the frame's arrival on the host to its publication, by quantile.",
             labels=[*labels, "quantile"],
         )
+        color_counters = {
+            key: CounterMetricFamily(f"{PREFIX}_camera_color_{name}", text, labels=labels)
+            for key, name, text in (
+                ("published", "frames_published", "The RGB camera's images published."),
+                (
+                    "unpaired",
+                    "frames_unpaired",
+                    "Depth frames published without an RGB image near enough in time.",
+                ),
+            )
+        }
+        color_offset = GaugeMetricFamily(
+            f"{PREFIX}_camera_color_offset_seconds",
+            "The RGB camera's images minus their depth frames' capture time over recent frames "
+            "(quantile 0.5; 0 = min, 1 = max): it is not triggered by the rig's sync.",
+            labels=[*labels, "quantile"],
+        )
         for name, cam in cameras.items():
+            color = cam.get("color")
+            if isinstance(color, dict):
+                for key, family in color_counters.items():
+                    family.add_metric([rig, name], float(color.get(key, 0)))
+                for q, key in (("0", "min"), ("0.5", "p50"), ("1", "max")):
+                    value = _ms(color.get("offset_ms", {}).get(key))
+                    if value is not None:
+                        color_offset.add_metric([rig, name, q], value)
             fps.add_metric([rig, name], float(cam.get("fps", 0.0)))
             connected.add_metric([rig, name], 1.0 if cam.get("connected") else 0.0)
             for key, family in counters.items():
@@ -100,6 +125,8 @@ class StatusCollector(Collector):
         yield connected
         yield from counters.values()
         yield latency
+        yield from color_counters.values()
+        yield color_offset
 
     @staticmethod
     def _sets(sets: dict[str, Any], rig: str) -> Iterator[Metric]:

@@ -53,6 +53,9 @@ class _CameraMetrics:
     fps: float = 0.0
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
     rejected: int = 0  # frames a source handed over in a shape the camera does not have
+    color_published: int = 0  # the RGB camera's images published
+    color_unpaired: int = 0  # depth frames published without one (none near enough in time)
+    color_offset_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
 
 
 @dataclass
@@ -611,6 +614,11 @@ class CaptureService:
             m = self._metrics[frame.camera]
             m.published += 1
             m.latency_ms.append((t_pub - frame.t_host_ns) / 1e6)
+            if frame.color is not None:
+                m.color_published += 1
+                m.color_offset_ms.append(frame.color.offset_ns / 1e6)
+            elif self._camera_configs[frame.camera].color.rgb:
+                m.color_unpaired += 1
         if self.ros2 is not None:  # after the native topics: never delays them
             for frame in frames:
                 self._to_ros2(self.ros2.publish_frame, frame, t_sync)
@@ -715,7 +723,10 @@ class CaptureService:
                     "p50": percentile(m.latency_ms, 50),
                     "p99": percentile(m.latency_ms, 99),
                 },
+                "ir_format": "rgb8" if self._camera_configs[name].color.ir_rgb else "y8",
             }
+            if self._camera_configs[name].color.rgb:
+                cameras[name]["color"] = self._color_status(m)
         return {
             "v": 1,
             "rig": self.config.rig,
@@ -737,6 +748,23 @@ class CaptureService:
             "ros2": {"enabled": self.ros2 is not None, "errors": self._ros2_errors},
             "recorder": self._recorder_status(),
             "viewer": viewer.status() if (viewer := self.viewer) is not None else {"mode": "none"},
+        }
+
+    @staticmethod
+    def _color_status(m: _CameraMetrics) -> dict[str, Any]:
+        """The RGB camera's frames: how many, and how far from their depth frames in time
+        (colour minus depth, over the last 300): it is not triggered by the rig's sync, so
+        the offset is its own phase, drifting with its clock."""
+        offsets = list(m.color_offset_ms)
+        return {
+            "published": m.color_published,
+            "unpaired": m.color_unpaired,
+            "genlocked": False,
+            "offset_ms": {
+                "p50": percentile(offsets, 50),
+                "min": min(offsets) if offsets else None,
+                "max": max(offsets) if offsets else None,
+            },
         }
 
     def stats_line(self) -> str:

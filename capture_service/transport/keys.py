@@ -19,6 +19,10 @@ class Keys:
     def ir(self, camera: str) -> str:
         return f"{self.prefix}/{self.rig}/{camera}/ir"
 
+    def color(self, camera: str) -> str:
+        """The RGB camera's images (rgb8)."""
+        return f"{self.prefix}/{self.rig}/{camera}/color"
+
     def info(self, camera: str) -> str:
         return f"{self.prefix}/{self.rig}/{camera}/info"
 

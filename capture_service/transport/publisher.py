@@ -54,6 +54,8 @@ class RigPublisher:
         self._rig = keys.rig
         self._depth: dict[str, zenoh.Publisher] = {}
         self._ir: dict[str, zenoh.Publisher] = {}
+        self._color: dict[str, zenoh.Publisher] = {}
+        self._has_color = {c.name: c.color is not None for c in cameras}
         self._truth: dict[str, zenoh.Publisher] = {}
         self._denoised: dict[str, zenoh.Publisher] = {}
         self._info: dict[str, zenoh.Publisher] = {}
@@ -63,6 +65,8 @@ class RigPublisher:
         for cam in cameras:
             self._depth[cam.name] = self._publisher(keys.depth(cam.name, "raw"), cc)
             self._ir[cam.name] = self._publisher(keys.ir(cam.name), cc)
+            if cam.color is not None:
+                self._color[cam.name] = self._publisher(keys.color(cam.name), cc)
             if truth:
                 self._truth[cam.name] = self._publisher(keys.depth(cam.name, "truth"), cc)
             if denoised:
@@ -193,6 +197,19 @@ class RigPublisher:
             frame.ir, dict(base, stream="ir", stage="raw", t_pub_ns=time.time_ns())
         )
         self._ir[frame.camera].put(self.shm.wrap(payload), attachment=attachment)
+        color = frame.color
+        publisher = self._color.get(frame.camera)
+        if color is not None and publisher is not None:
+            # the RGB camera's own counter and timestamp; the set, and the depth frame it was
+            # paired with, of the depth
+            meta = dict(
+                base, stream="color", stage="raw", frame=color.frame_number,
+                t_device_ns=color.t_device_ns, depth_frame=frame.frame_number,
+                t_offset_ns=color.offset_ns, aligned=color.image.shape[:2] == frame.depth.shape,
+                t_pub_ns=time.time_ns(),
+            )  # fmt: skip
+            payload, attachment = encode_image(color.image, meta)
+            publisher.put(self.shm.wrap(payload), attachment=attachment)
         if self.truth and frame.truth is not None:
             meta = dict(
                 base,
@@ -233,16 +250,31 @@ class RigPublisher:
                     "complete": fs.complete,
                     "missing": fs.missing,
                     "frames": {
-                        name: {
-                            "frame": f.frame_number,
-                            "t_device_ns": f.t_device_ns,
-                            "t_sync_ns": f.t_global_ns,
-                        }
-                        for name, f in fs.frames.items()
+                        name: self._frameset_entry(name, f) for name, f in fs.frames.items()
                     },
                 }
             )
         )
+
+    def _frameset_entry(self, name: str, f: Frame) -> dict[str, Any]:
+        entry: dict[str, Any] = {
+            "frame": f.frame_number,
+            "t_device_ns": f.t_device_ns,
+            "t_sync_ns": f.t_global_ns,
+        }
+        if self._has_color.get(name):
+            # the RGB camera's frame in this set, or None: honest about the pairing
+            c = f.color
+            entry["color"] = (
+                None
+                if c is None
+                else {
+                    "frame": c.frame_number,
+                    "t_device_ns": c.t_device_ns,
+                    "offset_ns": c.offset_ns,
+                }
+            )
+        return entry
 
     def publish_status(self, status: dict[str, Any]) -> None:
         self._status.put(_json(status))

@@ -20,7 +20,8 @@ FORMATS: dict[str, tuple[np.dtype[Any], int]] = {
     "y8": (np.dtype("u1"), 1),
     "rgb8": (np.dtype("u1"), 3),
 }
-STREAMS = {"depth": ("z16",), "ir": ("y8",), "color": ("rgb8",)}
+# ir is rgb8 when the left imager runs in its colour mode (realsense-ros: infra_rgb)
+STREAMS = {"depth": ("z16",), "ir": ("y8", "rgb8"), "color": ("rgb8",)}
 STAGES = ("raw", "denoised", "truth")
 MAX_SIDE = 16384  # pixels: anything larger is refused before a buffer is looked at
 MAX_DEPTH_SCALE = 1.0  # metres per unit; the D415's is 0.001
@@ -45,6 +46,9 @@ REQUIRED: dict[str, str] = {
 }
 REQUIRED_Z16 = {"depth_scale": f"a number in (0, {MAX_DEPTH_SCALE:g}] (metres per unit)"}
 REQUIRED_DENOISED = {"model": _STR, "t_denoise_ms": "a number >= 0"}
+# the RGB camera's frames: the depth frame each was paired with, and how far from it (checked
+# where present: they came after the stream was in the contract)
+CHECKED_COLOR = {"depth_frame": _COUNT, "t_offset_ns": "an integer time in ns"}
 
 
 class WireFormatError(ValueError):
@@ -62,6 +66,13 @@ class ImageMessage:
     def latency_ms(self) -> float:
         """Publish-to-receive latency (host clocks must agree across machines)."""
         return (self.t_recv_ns - int(self.meta.get("t_pub_ns", self.t_recv_ns))) / 1e6
+
+    @property
+    def rgb(self) -> npt.NDArray[np.uint8]:
+        """An rgb8 image `(H, W, 3)` (the RGB camera's, or the left imager's colour mode)."""
+        if self.meta.get("format") != "rgb8":
+            raise WireFormatError(f"{self.key}: not a colour image (format {self.meta.get('format')})")  # fmt: skip
+        return self.image
 
     @property
     def depth_m(self) -> npt.NDArray[np.float32]:
@@ -121,8 +132,10 @@ def _valid(key: str, value: Any, meta: dict[str, Any]) -> bool:
         return isinstance(value, str) and value in STREAMS.get(str(meta.get("stream")), ())
     if key in ("width", "height"):
         return _is_int(value) and 1 <= value <= MAX_SIDE
-    if key in ("set", "frame", "t_device_ns", "t_sync_ns", "t_pub_ns"):
+    if key in ("set", "frame", "t_device_ns", "t_sync_ns", "t_pub_ns", "depth_frame"):
         return _is_int(value) and value >= 0
+    if key == "t_offset_ns":
+        return _is_int(value)
     if key == "depth_scale":
         return _is_number(value) and 0 < value <= MAX_DEPTH_SCALE
     if key == "t_denoise_ms":
@@ -148,6 +161,8 @@ def decode_attachment(attachment: bytes | None) -> dict[str, Any]:
         required |= REQUIRED_Z16
     if meta.get("stage") == "denoised":
         required |= REQUIRED_DENOISED
+    if meta.get("stream") == "color":
+        required |= {k: v for k, v in CHECKED_COLOR.items() if k in meta}
     missing = [k for k in required if k not in meta]
     if missing:
         raise WireFormatError(f"attachment lacks {', '.join(missing)}")
