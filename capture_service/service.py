@@ -482,7 +482,13 @@ class CaptureService:
         # the clean depth is part of the output only when asked for (--truth; a replay of a
         # recording that holds it): the mock's frames always carry it, for the live error
         truth = self.config.mock.truth
-        set_bytes = sum(c.width * c.height * (3 + 2 * truth) for c in cams)
+        set_bytes = sum(
+            c.width * c.height * (3 + 2 * truth + 2 * c.color.ir_rgb)
+            + 3
+            * c.color.rgb
+            * (c.width * c.height if c.color.align else c.color.width * c.color.height)
+            for c in cams
+        )
         queue_sets = queue_length(rec.queue_s, sets_per_s, set_bytes, rec.queue_sets)
         return Recorder(
             folder, session, text, every=every, allow_partial=rec.allow_partial,

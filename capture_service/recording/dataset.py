@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
+from capture_service.color import DepthToColor
 from capture_service.errors import UserError
 from capture_service.frames import Intrinsics
 from capture_service.recording.device_repository import FILENAME as REPOSITORY
@@ -311,7 +312,7 @@ class RecordingSets:
         views = []
         for camera in self.cameras:
             depth, ir, truth = images[camera]
-            if ir.shape != depth.shape or (truth is not None and truth.shape != depth.shape):
+            if ir.shape[:2] != depth.shape or (truth is not None and truth.shape != depth.shape):
                 raise RecordingError(
                     f"{self.folder}: set {s.set_id} of segment {s.segment}, camera {camera!r}: "
                     f"depth {depth.shape}, IR {ir.shape} and truth "
@@ -324,13 +325,54 @@ class RecordingSets:
                 View(
                     camera=camera,
                     depth=depth_to_mm(depth, scale),
-                    ir=ir,
+                    ir=grey(ir),
                     truth=np.zeros_like(depth) if truth is None else depth_to_mm(truth, scale),
                     intrinsics=self.models[s.segment][camera].intrinsics_at(w, h),
                     T_rig_camera=self.models[s.segment][camera].T_rig_camera.copy(),
                 )
             )
         return WorldSet(family=FAMILY, noise=NOISE, seed=position, views=views)
+
+    def load_color(self, i: int) -> dict[str, U8]:
+        """Set i's colour registered to its depth, per camera that has one: the left imager's
+        colour where it recorded in that mode (pixel-aligned by construction), else the RGB
+        camera's image registered with the camera's extrinsics, as `export-ddd` writes it."""
+        _, s = self.entries[i]
+        images, colors = s.load(), s.load_color()
+        out: dict[str, U8] = {}
+        for camera in self.cameras:
+            depth, ir, _ = images[camera]
+            if ir.ndim == 3:
+                out[camera] = ir
+            elif camera in colors:
+                out[camera] = self._register(s, camera, depth, colors[camera])
+        return out
+
+    def _register(self, s: RecordedSet, camera: str, depth: U16, color: U8) -> U8:
+        if color.shape[:2] == depth.shape:
+            return color  # recorded aligned (color.align)
+        info = _camera_infos(self.folder, s.segment, self.reader.session).get(camera)
+        try:
+            from capture_service.sources.replay import color_info_from_json
+
+            ci = color_info_from_json(info.get("color") if isinstance(info, dict) else None)
+        except (KeyError, TypeError, ValueError):
+            ci = None
+        if ci is None:
+            raise RecordingError(
+                f"{self.folder}: camera {camera!r} recorded colour but its info in {SESSION} has "
+                "no RGB camera intrinsics and extrinsics (color); restore session.json"
+            )
+        h, w = depth.shape
+        align = DepthToColor(self.models[s.segment][camera].intrinsics_at(w, h), ci.intrinsics, ci.T_color_depth)  # fmt: skip
+        return align.align(depth, _depth_scale(s, camera, self.folder), color)
+
+
+def grey(ir: U8) -> U8:
+    """The IR image as one channel: the left imager's colour mode as its luminance."""
+    if ir.ndim == 2:
+        return ir
+    return np.asarray(cv2.cvtColor(ir, cv2.COLOR_RGB2GRAY), dtype=np.uint8)
 
 
 # --- the paper's layout -----------------------------------------------------------------------
@@ -486,7 +528,12 @@ class DDDSets:
             files = s.files[device]
             depth = _read_png(files["depth"], cv2.IMREAD_ANYDEPTH, np.uint16)
             color = _read_png(files["color"], cv2.IMREAD_UNCHANGED, np.uint8)
-            ir = np.ascontiguousarray(color[..., 0]) if color.ndim == 3 else color
+            # the grey IR written three times, or real colour: its luminance either way
+            ir = (
+                np.asarray(cv2.cvtColor(color, cv2.COLOR_BGR2GRAY), np.uint8)
+                if color.ndim == 3
+                else color
+            )
             truth = (
                 _read_png(files["truth"], cv2.IMREAD_ANYDEPTH, np.uint16)
                 if "truth" in files

@@ -341,6 +341,11 @@ def _write_sets(
         position, s = source.entries[k]
         set_id = f"{position:08d}"
         ws = source.load(k)
+        coloured = any(
+            cam.get("color") is not None or cam.get("ir_format") == "rgb8"
+            for cam in s.cameras.values()
+        )
+        colors = source.load_color(k) if coloured else {}
         for view in ws.views:
             if view.depth.shape != shapes[view.camera]:
                 h, w = shapes[view.camera]
@@ -350,10 +355,15 @@ def _write_sets(
                     f"first set is {w}x{h}, and the paper's layout holds one resolution per "
                     "device; export runs of different resolutions from separate recordings"
                 )
-            images: list[tuple[str, npt.NDArray[Any]]] = [
-                ("depth", view.depth),
-                ("color", cv2.merge([view.ir, view.ir, view.ir])),
-            ]
+            # the real colour, registered to depth, where it was recorded; else the grey IR
+            # three times (the loader unpacks h, w, c)
+            rgb = colors.get(view.camera)
+            color = (
+                cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+                if rgb is not None
+                else cv2.merge([view.ir] * 3)
+            )
+            images: list[tuple[str, npt.NDArray[Any]]] = [("depth", view.depth), ("color", color)]
             if s.cameras[view.camera].get("truth") is not None:
                 images.append(("truth", view.truth))
             for kind, img in images:

@@ -170,8 +170,10 @@ def _segment_numbers(folder: Path) -> list[int]:
 
 def encode_image(img: npt.NDArray[Any], fmt: str = FORMAT) -> bytes:
     """One image's file content in recording format `fmt`: a PNG (version 1), or a zstd frame
-    of an NPY file holding the (H, W) little-endian array (version 2)."""
+    of an NPY file holding the (H, W) (or (H, W, 3) RGB) little-endian array (version 2)."""
     if fmt == FORMAT_V1:
+        if img.ndim == 3:  # rgb8: PNG files hold their channels in OpenCV's order
+            img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
         ok, buf = cv2.imencode(".png", img, _PNG_PARAMS)
         if not ok:
             raise ValueError(f"a {img.dtype} {img.shape} image cannot be PNG-encoded")
@@ -207,8 +209,8 @@ def _decode_npy_zst(data: bytes) -> npt.NDArray[Any]:
         shape, fortran_order, dtype = npy.read_array_header_1_0(f)
     except ValueError as exc:
         raise ValueError(f"a damaged NPY header in the zstd frame ({exc})") from None
-    if fortran_order or len(shape) != 2:
-        raise ValueError(f"a {'Fortran-ordered ' if fortran_order else ''}{shape} array, not (H, W)")  # fmt: skip
+    if fortran_order or not (len(shape) == 2 or (len(shape) == 3 and shape[2] == 3)):
+        raise ValueError(f"a {'Fortran-ordered ' if fortran_order else ''}{shape} array, not (H, W) or (H, W, 3)")  # fmt: skip
     want = int(np.prod(shape)) * dtype.itemsize
     if len(raw) - f.tell() != want:
         raise ValueError(f"{len(raw) - f.tell()} bytes of pixels where {shape} {dtype} needs {want}")  # fmt: skip
@@ -218,10 +220,13 @@ def _decode_npy_zst(data: bytes) -> npt.NDArray[Any]:
     return np.frombuffer(raw, dtype, offset=f.tell()).reshape(shape).astype(dtype.newbyteorder("="))
 
 
-def read_image(path: Path, dtype: type[np.generic], what: str = "") -> npt.NDArray[Any]:
-    """The (H, W) image of a recording file of either version (by its name: `.png` version 1,
-    `.npy.zst` version 2), checked to be of `dtype`. Anything else raises RecordingError in one
-    line naming the file, what is wrong, and `what` (e.g. "set 12")."""
+def read_image(
+    path: Path, dtype: type[np.generic], what: str = "", channels: int = 1
+) -> npt.NDArray[Any]:
+    """The (H, W) image (`channels` 3: (H, W, 3) RGB) of a recording file of either version
+    (by its name: `.png` version 1, `.npy.zst` version 2), checked to be of `dtype`. Anything
+    else raises RecordingError in one line naming the file, what is wrong, and `what` (e.g.
+    "set 12")."""
     where = f" ({what})" if what else ""
     img: npt.NDArray[Any]
     if path.name.endswith(_SUFFIX[FORMAT_V2]):
@@ -244,10 +249,12 @@ def read_image(path: Path, dtype: type[np.generic], what: str = "") -> npt.NDArr
             raise RecordingError(
                 f"{path}: missing or not a readable image{where}; restore the file, or skip the set"
             )
-        img = png
-    if img.dtype != dtype or img.ndim != 2:
+        img = cv2.cvtColor(png, cv2.COLOR_BGR2RGB) if png.ndim == 3 and png.shape[2] == 3 else png
+    want = "(H, W)" if channels == 1 else f"(H, W, {channels})"
+    shape_ok = img.ndim == 2 if channels == 1 else img.ndim == 3 and img.shape[2] == channels
+    if img.dtype != dtype or not shape_ok:
         raise RecordingError(
-            f"{path}: a {img.dtype} {img.shape} image where (H, W) {np.dtype(dtype)} is "
+            f"{path}: a {img.dtype} {img.shape} image where {want} {np.dtype(dtype)} is "
             "expected; restore the file, or skip the set"
         )
     return img
@@ -433,6 +440,8 @@ class RecordingWriter:
                 jobs += [(name, "depth", frame.depth), (name, "ir", frame.ir)]
                 if frame.truth is not None and self.record_truth:
                     jobs.append((name, "truth", frame.truth))
+                if frame.color is not None:
+                    jobs.append((name, "color", frame.color.image))
             for name, kind, img in jobs:
                 _check_image(name, kind, img)
             # encoding is most of the cost, and both zstd and OpenCV's PNG release the GIL
@@ -445,8 +454,8 @@ class RecordingWriter:
             ))  # fmt: skip
             for name, frame in fs.frames.items():
                 stem = f"{fs.set_id:08d}_{name}"
-                rel: dict[str, str | None] = {"truth": None}
-                for kind in ("depth", "ir", "truth"):
+                rel: dict[str, str | None] = {"truth": None, "color": None}
+                for kind in ("depth", "ir", "truth", "color"):
                     if (name, kind) not in encoded:
                         continue
                     data = encoded[(name, kind)]
@@ -466,6 +475,17 @@ class RecordingWriter:
                     "ir": rel["ir"],
                     "truth": rel["truth"],
                 }
+                if frame.ir.ndim == 3:
+                    cameras[name]["ir_format"] = "rgb8"
+                color = frame.color
+                if color is not None:
+                    cameras[name]["color"] = rel["color"]
+                    cameras[name]["color_meta"] = {
+                        "frame": int(color.frame_number),
+                        "t_device_ns": int(color.t_device_ns),
+                        "t_global_ns": int(color.t_global_ns),
+                        "offset_ns": int(color.offset_ns),
+                    }
             entry = {
                 "segment": self._segment,
                 "set": int(fs.set_id),
@@ -543,10 +563,13 @@ def _json_bytes(doc: Any, indent: int | None = None) -> bytes:
 
 
 def _check_image(camera: str, kind: str, img: npt.NDArray[Any]) -> None:
-    dtype = np.uint8 if kind == "ir" else np.uint16
-    if img.dtype != dtype or img.ndim != 2:
+    dtype = np.uint8 if kind in ("ir", "color") else np.uint16
+    rgb = img.ndim == 3 and img.shape[2] == 3
+    shape_ok = rgb if kind == "color" else img.ndim == 2 or (kind == "ir" and rgb)
+    if img.dtype != dtype or not shape_ok:
+        want = {"color": "(H, W, 3)", "ir": "(H, W) or (H, W, 3)"}.get(kind, "(H, W)")
         raise ValueError(
-            f"camera {camera}: the {kind} image must be (H, W) {np.dtype(dtype)}, "
+            f"camera {camera}: the {kind} image must be {want} {np.dtype(dtype)}, "
             f"got {img.dtype} {img.shape}"
         )
 
@@ -565,22 +588,44 @@ class RecordedSet:
     folder: Path  # the recording's folder, which the image paths are relative to
 
     def load(self) -> ImageSet:
-        """Per camera (depth uint16, ir uint8, truth uint16 or None)."""
+        """Per camera (depth uint16, ir uint8, truth uint16 or None); ir is (H, W), or (H, W, 3)
+        RGB where the left imager recorded in its colour mode (`ir_format` rgb8)."""
         out: ImageSet = {}
         for name, cam in self.cameras.items():
             depth = self._image(cam.get("depth"), np.uint16)
-            ir = self._image(cam.get("ir"), np.uint8)
+            ir_channels = 3 if cam.get("ir_format") == "rgb8" else 1
+            ir = self._image(cam.get("ir"), np.uint8, ir_channels)
             truth = None if cam.get("truth") is None else self._image(cam["truth"], np.uint16)
             out[name] = (depth, ir, truth)
         return out
 
-    def _image(self, rel: Any, dtype: type[np.generic]) -> npt.NDArray[Any]:
+    def load_color(self) -> dict[str, npt.NDArray[np.uint8]]:
+        """The RGB camera's image `(H, W, 3)` of each camera that recorded one in this set."""
+        return {
+            name: self._image(cam["color"], np.uint8, 3)
+            for name, cam in self.cameras.items()
+            if cam.get("color") is not None
+        }
+
+    def color_meta(self, camera: str) -> dict[str, int] | None:
+        """The RGB frame's counter, times and offset from its depth frame, as recorded."""
+        meta = self.cameras.get(camera, {}).get("color_meta")
+        keys = ("frame", "t_device_ns", "t_global_ns", "offset_ns")
+        if not isinstance(meta, dict) or not all(_is_count(meta.get(k)) for k in keys[:3]) or not isinstance(meta.get("offset_ns"), int):  # fmt: skip
+            return None
+        return {k: int(meta[k]) for k in keys}
+
+    def _image(self, rel: Any, dtype: type[np.generic], channels: int = 1) -> npt.NDArray[Any]:
         if not isinstance(rel, str) or not rel:
             raise RecordingError(
                 f"{self.folder / INDEX}: set {self.set_id} names no image path ({rel!r}); "
                 "the index is damaged, restore it from a backup"
             )
-        return read_image(self.folder / rel, dtype, f"set {self.set_id}")
+        return read_image(self.folder / rel, dtype, f"set {self.set_id}", channels)
+
+
+def _is_count(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
 
 
 class RecordingReader:
@@ -667,6 +712,8 @@ class RecordingReader:
         count = partial = 0
         first = last = None
         cameras: set[str] = set()
+        color: set[str] = set()
+        ir_rgb: set[str] = set()
         skews: list[int] = []
         for s in self.sets():
             count += 1
@@ -674,6 +721,8 @@ class RecordingReader:
             first = s.t_sync_ns if first is None else first
             last = s.t_sync_ns
             cameras.update(s.cameras)
+            color.update(c for c, cam in s.cameras.items() if cam.get("color") is not None)
+            ir_rgb.update(c for c, cam in s.cameras.items() if cam.get("ir_format") == "rgb8")
             skews.append(s.skew_ns)
         size = 0
         for root, _dirs, files in os.walk(self.folder):
@@ -687,6 +736,8 @@ class RecordingReader:
             "sets": count,
             "segments": len(_segment_numbers(self.folder)),
             "cameras": sorted(cameras),
+            "color": sorted(color),  # cameras whose RGB camera was recorded
+            "ir_rgb": sorted(ir_rgb),  # cameras whose left imager recorded in colour
             "duration_s": (last - first) / 1e9 if first is not None and last is not None else 0.0,
             "partial": partial,
             "size_bytes": size,

@@ -26,7 +26,7 @@ import numpy as np
 
 from capture_service.config import ServiceConfig
 from capture_service.errors import ConfigError
-from capture_service.frames import CameraInfo, Frame, Intrinsics
+from capture_service.frames import CameraInfo, ColorFrame, ColorInfo, Frame, Intrinsics
 from capture_service.recording.format import RecordedSet, RecordingError, RecordingReader
 from capture_service.sources.base import CameraSource, DeviceLost, SourceFinished
 
@@ -38,12 +38,36 @@ DECODERS = 2
 _END = object()  # the recording has played to its end
 
 
+def _intrinsics(k: dict[str, Any], width: int, height: int) -> Intrinsics:
+    return Intrinsics(
+        width, height, float(k["fx"]), float(k["fy"]), float(k["cx"]), float(k["cy"]),
+        str(k.get("model", "brown_conrady")), tuple(float(c) for c in k.get("coeffs", ())),
+    )  # fmt: skip
+
+
+def color_info_from_json(doc: Any) -> ColorInfo | None:
+    """The RGB camera of a camera info's `color` (None when it had none)."""
+    if doc is None:
+        return None
+    width, height = int(doc["width"]), int(doc["height"])
+    T = np.asarray(doc["extrinsics"]["T_color_depth"], dtype=np.float64).reshape(4, 4)
+    return ColorInfo(
+        width=width, height=height, fps=int(doc["fps"]),
+        intrinsics=_intrinsics(doc["intrinsics"], width, height), T_color_depth=T,
+        aligned=bool(doc.get("aligned_to_depth", False)), genlocked=bool(doc.get("genlocked", False)),
+        readout_ms=float(doc.get("readout_ms", 0.0)),
+    )  # fmt: skip
+
+
 def camera_info_from_json(name: str, doc: dict[str, Any], folder: Path) -> CameraInfo:
     """A recorded camera's info (the contract's `info` JSON), now served by backend replay."""
     try:
         k = doc["intrinsics"]
         T = np.asarray(doc["extrinsics"]["T_rig_camera"], dtype=np.float64).reshape(4, 4)
         width, height = int(doc["width"]), int(doc["height"])
+        ir_format = doc.get("ir_format", "y8")
+        if ir_format not in ("y8", "rgb8"):
+            raise ValueError(f"ir_format {ir_format!r}")
         return CameraInfo(
             name=name,
             serial=str(doc["serial"]),
@@ -51,16 +75,7 @@ def camera_info_from_json(name: str, doc: dict[str, Any], folder: Path) -> Camer
             height=height,
             fps=int(doc["fps"]),
             depth_scale=float(doc["depth_scale"]),
-            intrinsics=Intrinsics(
-                width,
-                height,
-                float(k["fx"]),
-                float(k["fy"]),
-                float(k["cx"]),
-                float(k["cy"]),
-                str(k.get("model", "brown_conrady")),
-                tuple(float(c) for c in k.get("coeffs", ())),
-            ),
+            intrinsics=_intrinsics(k, width, height),
             T_rig_camera=T,
             sync_role=doc.get("sync_role", "none"),
             firmware=str(doc.get("firmware", "")),
@@ -68,6 +83,8 @@ def camera_info_from_json(name: str, doc: dict[str, Any], folder: Path) -> Camer
             device_name=str(doc.get("device_name", "Intel RealSense D415")),
             recording=str(folder),
             calibration=str(doc.get("calibration", "")),
+            color=color_info_from_json(doc.get("color")),
+            ir_format=ir_format,
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(
@@ -155,7 +172,7 @@ class ReplayConductor:
         ahead: deque[tuple[RecordedSet, Future[Any]]] = deque()
         sets = self._sets()
         for s in sets:
-            ahead.append((s, pool.submit(s.load)))
+            ahead.append((s, pool.submit(lambda s=s: (s.load(), s.load_color()))))
             if len(ahead) >= PREFETCH_SETS:
                 head, fut = ahead.popleft()
                 yield head, fut
@@ -174,7 +191,7 @@ class ReplayConductor:
                     max_frame = 0
                     for rec, fut in self._decoded(pool):
                         try:
-                            images = fut.result()
+                            images, colors = fut.result()
                         except RecordingError as exc:
                             log.warning("replay: set %d skipped: %s", rec.set_id, exc)
                             continue
@@ -195,6 +212,16 @@ class ReplayConductor:
                             meta = rec.cameras[name]
                             depth, ir, truth = images[name]
                             max_frame = max(max_frame, int(meta["frame"]))
+                            color = None
+                            cmeta = rec.color_meta(name)
+                            if name in colors and cmeta is not None:
+                                color = ColorFrame(
+                                    image=colors[name],
+                                    frame_number=cmeta["frame"] + frame_offset,
+                                    t_device_ns=cmeta["t_device_ns"] + t_offset,
+                                    t_global_ns=cmeta["t_global_ns"] + t_offset,
+                                    offset_ns=cmeta["offset_ns"],
+                                )
                             frames[name] = Frame(
                                 camera=name,
                                 serial=self.infos[name].serial,
@@ -208,6 +235,7 @@ class ReplayConductor:
                                 intrinsics=self.infos[name].intrinsics,
                                 truth=truth,
                                 recorded_set=rec.set_id + id_offset,
+                                color=color,
                             )
                         if not self._release(frames):
                             return
@@ -300,9 +328,16 @@ def replay_config(
     recorded = reader.session.get("cameras")
     if not isinstance(recorded, dict) or not recorded:
         raise ConfigError(f"{Path(folder) / 'session.json'}: names no cameras; restore it from a backup")  # fmt: skip
+    from capture_service.config import ColorConfig
+
     cameras = []
     for name, doc in recorded.items():
         info = camera_info_from_json(name, doc, Path(folder))
+        c = info.color
+        color = ColorConfig(
+            rgb=c is not None, width=c.width if c else 640, height=c.height if c else 360,
+            align=bool(c and c.aligned), ir_rgb=info.ir_format == "rgb8",
+        )  # fmt: skip
         cameras.append(
             CameraConfig(
                 name=name,
@@ -312,6 +347,7 @@ def replay_config(
                 height=info.height,
                 fps=info.fps,
                 sync_role=info.sync_role,
+                color=color,
             )
         )
     config = (base or default_mock_config()).model_copy(deep=True)
