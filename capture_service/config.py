@@ -368,7 +368,7 @@ class ReplayConfig(_Model):
 
 Ros2Topic = Literal[
     "depth/image_rect_raw", "depth/denoised", "depth/camera_info", "infra1/image_rect_raw",
-    "tf_static",
+    "tf_static", "color/image_raw", "color/camera_info",
 ]  # fmt: skip
 
 
@@ -380,7 +380,7 @@ class Ros2Config(_Model):
     topics: list[Ros2Topic] = Field(
         default_factory=lambda: list(get_args(Ros2Topic)),
         description="Which topics: each camera's raw and denoised depth, camera info and IR, "
-        "and the rig's /tf_static.",
+        "its RGB camera's image and camera info (where colour is on), and the rig's /tf_static.",
     )  # fmt: skip
 
 

@@ -151,6 +151,7 @@ class ColorFrame:
     t_device_ns: int  # start of exposure (first row), in the camera's own clock
     t_global_ns: int  # the same mapped to the host clock, as for depth
     offset_ns: int  # this frame's time minus its depth frame's (t_global_ns), signed
+    aligned: bool = False  # registered to the depth image (at the depth's size)
 
 
 @dataclass

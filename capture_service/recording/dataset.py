@@ -349,8 +349,9 @@ class RecordingSets:
         return out
 
     def _register(self, s: RecordedSet, camera: str, depth: U16, color: U8) -> U8:
-        if color.shape[:2] == depth.shape:
-            return color  # recorded aligned (color.align)
+        meta = s.color_meta(camera)
+        if meta is not None and meta["aligned"]:
+            return color  # recorded registered to depth (color.align)
         info = _camera_infos(self.folder, s.segment, self.reader.session).get(camera)
         try:
             from capture_service.sources.replay import color_info_from_json

@@ -485,6 +485,7 @@ class RecordingWriter:
                         "t_device_ns": int(color.t_device_ns),
                         "t_global_ns": int(color.t_global_ns),
                         "offset_ns": int(color.offset_ns),
+                        "aligned": bool(color.aligned),
                     }
             entry = {
                 "segment": self._segment,
@@ -608,12 +609,13 @@ class RecordedSet:
         }
 
     def color_meta(self, camera: str) -> dict[str, int] | None:
-        """The RGB frame's counter, times and offset from its depth frame, as recorded."""
+        """The RGB frame's counter, times and offset from its depth frame, and whether it is
+        registered to depth (`aligned`, 0 or 1), as recorded."""
         meta = self.cameras.get(camera, {}).get("color_meta")
         keys = ("frame", "t_device_ns", "t_global_ns", "offset_ns")
         if not isinstance(meta, dict) or not all(_is_count(meta.get(k)) for k in keys[:3]) or not isinstance(meta.get("offset_ns"), int):  # fmt: skip
             return None
-        return {k: int(meta[k]) for k in keys}
+        return {**{k: int(meta[k]) for k in keys}, "aligned": int(bool(meta.get("aligned")))}
 
     def _image(self, rel: Any, dtype: type[np.generic], channels: int = 1) -> npt.NDArray[Any]:
         if not isinstance(rel, str) or not rel:

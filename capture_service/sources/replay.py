@@ -221,6 +221,7 @@ class ReplayConductor:
                                     t_device_ns=cmeta["t_device_ns"] + t_offset,
                                     t_global_ns=cmeta["t_global_ns"] + t_offset,
                                     offset_ns=cmeta["offset_ns"],
+                                    aligned=bool(cmeta["aligned"]),
                                 )
                             frames[name] = Frame(
                                 camera=name,

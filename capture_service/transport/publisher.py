@@ -205,7 +205,7 @@ class RigPublisher:
             meta = dict(
                 base, stream="color", stage="raw", frame=color.frame_number,
                 t_device_ns=color.t_device_ns, depth_frame=frame.frame_number,
-                t_offset_ns=color.offset_ns, aligned=color.image.shape[:2] == frame.depth.shape,
+                t_offset_ns=color.offset_ns, aligned=color.aligned,
                 t_pub_ns=time.time_ns(),
             )  # fmt: skip
             payload, attachment = encode_image(color.image, meta)

@@ -114,7 +114,12 @@ TOPIC_DENOISED = "depth/denoised"
 TOPIC_INFO = "depth/camera_info"
 TOPIC_IR = "infra1/image_rect_raw"
 TOPIC_TF_STATIC = "tf_static"
-TOPICS = frozenset({TOPIC_DEPTH, TOPIC_DENOISED, TOPIC_INFO, TOPIC_IR, TOPIC_TF_STATIC})
+TOPIC_COLOR = "color/image_raw"  # the RGB camera, as realsense-ros names it (rgb8)
+TOPIC_COLOR_INFO = "color/camera_info"
+TOPICS = frozenset({
+    TOPIC_DEPTH, TOPIC_DENOISED, TOPIC_INFO, TOPIC_IR, TOPIC_TF_STATIC, TOPIC_COLOR,
+    TOPIC_COLOR_INFO,
+})  # fmt: skip
 
 
 # --- names, keys and tokens ------------------------------------------------------------------
@@ -238,8 +243,8 @@ class _Cdr:
 
 
 def image_cdr(stamp_ns: int, frame_id: str, image: npt.NDArray[Any], encoding: str) -> bytes:
-    """sensor_msgs/msg/Image for a (H, W) uint16 (16UC1) or uint8 (mono8) image, with its
-    encapsulation header. The pixels are copied once, straight into the message."""
+    """sensor_msgs/msg/Image for a (H, W) uint16 (16UC1) or uint8 (mono8) image, or a
+    (H, W, 3) uint8 one (rgb8), with its encapsulation header. The pixels are copied once, straight into the message."""
     pixels = np.ascontiguousarray(image, dtype=image.dtype.newbyteorder("<"))
     height, width = pixels.shape[:2]
     cdr = _Cdr()
@@ -451,7 +456,7 @@ class Ros2Publisher:
                 f"{sorted(self._ros_cameras.values())}"
             )
         self._infos = {c.name: c for c in cameras}
-        self._info_body: dict[tuple[str, Intrinsics], bytes] = {}  # camera info less its header
+        self._info_body: dict[tuple[str, Intrinsics], bytes] = {}  # info less its header, by frame
         self._lock = threading.Lock()
         self._closed = False
         self.zid = str(session.info.zid())
@@ -466,7 +471,11 @@ class Ros2Publisher:
                     (TOPIC_DENOISED, IMAGE, IMAGE_QOS),
                     (TOPIC_INFO, CAMERA_INFO, INFO_QOS),
                     (TOPIC_IR, IMAGE, IMAGE_QOS),
+                    (TOPIC_COLOR, IMAGE, IMAGE_QOS),
+                    (TOPIC_COLOR_INFO, CAMERA_INFO, INFO_QOS),
                 ):
+                    if kind in (TOPIC_COLOR, TOPIC_COLOR_INFO) and cam.color is None:
+                        continue  # only cameras whose RGB camera streams
                     if kind in self.topics:
                         self._declare(cam.name, kind, self.topic(cam.name, kind), ros_type, qos)
             if TOPIC_TF_STATIC in self.topics:
@@ -487,6 +496,9 @@ class Ros2Publisher:
 
     def ir_frame(self, camera: str) -> str:
         return f"{self.rig}_{self._ros_cameras[camera]}_infra1_optical_frame"
+
+    def color_frame(self, camera: str) -> str:
+        return f"{self.rig}_{self._ros_cameras[camera]}_color_optical_frame"
 
     @property
     def rig_frame(self) -> str:
@@ -542,9 +554,19 @@ class Ros2Publisher:
         cam = frame.camera
         self._known(cam)
         depth_id, ir_id = self.depth_frame(cam), self.ir_frame(cam)
+        ir_encoding = "rgb8" if frame.ir.ndim == 3 else "mono8"  # the left imager in colour
         self._put(cam, TOPIC_DEPTH, lambda: image_cdr(t_sync_ns, depth_id, frame.depth, "16UC1"))
-        self._put(cam, TOPIC_IR, lambda: image_cdr(t_sync_ns, ir_id, frame.ir, "mono8"))
-        self._put(cam, TOPIC_INFO, lambda: self._camera_info(cam, frame.intrinsics, t_sync_ns))
+        self._put(cam, TOPIC_IR, lambda: image_cdr(t_sync_ns, ir_id, frame.ir, ir_encoding))
+        self._put(cam, TOPIC_INFO, lambda: self._camera_info(depth_id, frame.intrinsics, t_sync_ns))  # fmt: skip
+        color, info = frame.color, self._infos[cam].color
+        if color is not None and info is not None:
+            # stamped with its own capture time (it is not triggered with depth), in its own
+            # optical frame with its own lens; registered to depth, in the depth's
+            stamp = t_sync_ns + color.offset_ns
+            color_id = depth_id if color.aligned else self.color_frame(cam)
+            intrinsics = frame.intrinsics if color.aligned else info.intrinsics
+            self._put(cam, TOPIC_COLOR, lambda: image_cdr(stamp, color_id, color.image, "rgb8"))
+            self._put(cam, TOPIC_COLOR_INFO, lambda: self._camera_info(color_id, intrinsics, stamp))  # fmt: skip
 
     def publish_denoised(
         self, frame: Frame, depth_u16: npt.NDArray[np.uint16], t_sync_ns: int
@@ -567,19 +589,20 @@ class Ros2Publisher:
             self._infos[info.name] = info
             moved = not np.array_equal(old.T_rig_camera, info.T_rig_camera)
         self._put(
-            info.name, TOPIC_INFO, lambda: self._camera_info(info.name, info.intrinsics, t_sync_ns)
+            info.name,
+            TOPIC_INFO,
+            lambda: self._camera_info(self.depth_frame(info.name), info.intrinsics, t_sync_ns),
         )
         if moved:
             self._publish_tf_static(time.time_ns())
 
-    def _camera_info(self, camera: str, intrinsics: Intrinsics, t_sync_ns: int) -> bytes:
+    def _camera_info(self, frame_id: str, intrinsics: Intrinsics, t_sync_ns: int) -> bytes:
         # everything after the header is the same for every frame of one stream mode
-        frame_id = self.depth_frame(camera)
-        body = self._info_body.get((camera, intrinsics))
+        body = self._info_body.get((frame_id, intrinsics))
         if body is None:
             full = camera_info_cdr(0, frame_id, intrinsics)
             body = full[len(self._header_bytes(0, frame_id)) :]
-            self._info_body[(camera, intrinsics)] = body
+            self._info_body[(frame_id, intrinsics)] = body
         return self._header_bytes(t_sync_ns, frame_id) + body
 
     @staticmethod
@@ -613,6 +636,17 @@ class Ros2Publisher:
                     (0.0, 0.0, 0.0, 1.0),
                 )
             )
+            if info.color is not None:  # the RGB camera beside the left imager
+                T = np.linalg.inv(np.asarray(info.color.T_color_depth, dtype=np.float64))
+                t = T[:3, 3]
+                out.append(
+                    Transform(
+                        self.depth_frame(info.name),
+                        self.color_frame(info.name),
+                        (float(t[0]), float(t[1]), float(t[2])),
+                        quaternion(T[:3, :3]),
+                    )
+                )
         return out
 
     def _publish_tf_static(self, stamp_ns: int) -> None:

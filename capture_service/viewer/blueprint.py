@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Sequence, Set
 from typing import Any
 
 from capture_service.viewer import paths
@@ -17,8 +17,11 @@ PLOTS = {
 }
 
 
-def rig_blueprint(rig: str, cameras: Sequence[str], denoised: bool = True) -> Any:
-    """A grid of depth (raw, denoised) and IR per camera, 3D views of the clouds, the plots."""
+def rig_blueprint(
+    rig: str, cameras: Sequence[str], denoised: bool = True, color: Set[str] = frozenset()
+) -> Any:
+    """A grid of depth (raw, denoised), IR and colour (the cameras in `color`) per camera, 3D
+    views of the clouds (coloured by the RGB camera where there is one), the plots."""
     import rerun.blueprint as rrb
 
     images = []
@@ -41,12 +44,21 @@ def rig_blueprint(rig: str, cameras: Sequence[str], denoised: bool = True) -> An
                 origin=paths.image(rig, cam), contents=["$origin/ir"], name=f"{cam} IR"
             )
         )
+        if cam in color:
+            images.append(
+                rrb.Spatial2DView(
+                    origin=paths.camera(rig, cam),
+                    contents=["$origin/color/image", "$origin/image/color"],
+                    name=f"{cam} colour",
+                )
+            )
 
     def cloud_view(stage: str, name: str) -> Any:
         contents = [f"+ /{rig}/**", f"- /{rig}/stats/**"]
         for cam in cameras:
             # the depth images would be back-projected a second time under their pinhole
             contents += [f"- /{paths.image(rig, cam)}/depth/**", f"- /{paths.image(rig, cam)}/ir"]
+            contents += [f"- /{paths.color(rig, cam)}", f"- /{paths.color(rig, cam, aligned=True)}"]
             other = "denoised" if stage == "raw" else "raw"
             contents.append(f"- /{paths.cloud(rig, cam, other)}")
         return rrb.Spatial3DView(origin=f"/{rig}", contents=contents, name=name)
@@ -60,7 +72,7 @@ def rig_blueprint(rig: str, cameras: Sequence[str], denoised: bool = True) -> An
     ]
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Grid(*images, grid_columns=3 if denoised else 2, name="cameras"),
+            rrb.Grid(*images, grid_columns=(3 if denoised else 2) + bool(color), name="cameras"),
             rrb.Vertical(
                 rrb.Horizontal(*clouds),
                 rrb.Grid(*plots, grid_columns=3, name="health"),

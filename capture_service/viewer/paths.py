@@ -26,6 +26,16 @@ def ir(rig: str, cam: str) -> str:
     return f"{rig}/{cam}/image/ir"
 
 
+def color_camera(rig: str, cam: str) -> str:
+    """The RGB camera's frame: Transform3D colour-to-depth camera (static)."""
+    return f"{rig}/{cam}/color"
+
+
+def color(rig: str, cam: str, aligned: bool = False) -> str:
+    """The RGB camera's image: under its own Pinhole, or under the depth's when registered."""
+    return f"{rig}/{cam}/image/color" if aligned else f"{rig}/{cam}/color/image"
+
+
 def cloud(rig: str, cam: str, stage: str) -> str:
     """Points3D in the camera's frame, placed in the rig frame by the camera's transform."""
     return f"{rig}/{cam}/cloud/{stage}"

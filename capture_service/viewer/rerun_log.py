@@ -43,8 +43,10 @@ class CameraFrame:
     camera: str
     depth: npt.NDArray[np.uint16] | None  # (H, W) z16
     depth_scale: float
-    ir: npt.NDArray[np.uint8] | None  # (H, W), pixel-aligned with depth
+    ir: npt.NDArray[np.uint8] | None  # (H, W) or (H, W, 3) RGB, pixel-aligned with depth
     offset_ms: float | None = None  # the frame's aligned time minus the set's time
+    color: npt.NDArray[np.uint8] | None = None  # (h, w, 3) the RGB camera's image
+    color_aligned: bool = False  # registered to depth
 
 
 @dataclass
@@ -121,6 +123,9 @@ class RigLogger:
         self._cameras = list(cameras)
         self._denoised = denoised
         self._rr = rr
+        # the RGB cameras: T_color_depth, intrinsics, size; and those the blueprint shows
+        self._color: dict[str, tuple[npt.NDArray[np.float64], dict[str, Any], int, int]] = {}
+        self._blueprint_color: set[str] = set()
         self.recording = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
         self.sink: OpenedSink = open_sink(
             self.recording, spec, self.config, blueprint=self._blueprint()
@@ -153,7 +158,13 @@ class RigLogger:
             return False
         frames = [
             CameraFrame(
-                name, f.depth, f.depth_scale, f.ir, offset_ms=(f.t_global_ns - fs.t_sync_ns) / 1e6
+                name,
+                f.depth,
+                f.depth_scale,
+                f.ir,
+                offset_ms=(f.t_global_ns - fs.t_sync_ns) / 1e6,
+                color=f.color.image if f.color is not None else None,
+                color_aligned=f.color is not None and f.color.aligned,
             )
             for name, f in fs.frames.items()
         ]
@@ -188,7 +199,14 @@ class RigLogger:
         if not self.wants(set_id) and last is not None and set_id - last < 2 * self.every_nth:
             return False
         self._last_denoised[camera] = set_id
-        item = CameraFrame(camera, depth, frame.depth_scale, frame.ir)
+        if isinstance(frame, CameraFrame):
+            color, aligned = frame.color, frame.color_aligned
+        else:
+            c = frame.color
+            color, aligned = (c.image, c.aligned) if c is not None else (None, False)
+        item = CameraFrame(
+            camera, depth, frame.depth_scale, frame.ir, color=color, color_aligned=aligned
+        )
         return self._offer(_DenoisedItem(set_id, t_sync_ns, item, t_denoise_ms))
 
     def submit_info(self, info: Mapping[str, Any]) -> None:
@@ -300,7 +318,9 @@ class RigLogger:
             return False
 
     def _blueprint(self) -> Any:
-        return rig_blueprint(self.rig, self._cameras, self._denoised) if self._cameras else None
+        if not self._cameras:
+            return None
+        return rig_blueprint(self.rig, self._cameras, self._denoised, color=set(self._color))
 
     def _log_static_rig(self) -> None:
         rr = self._rr
@@ -335,8 +355,33 @@ class RigLogger:
             ),
             static=True,
         )
-        if new_camera:
-            self._cameras.append(cam)
+        color = info.get("color")
+        if isinstance(color, dict):
+            # the RGB camera: its own frame beside the left imager, its own lens
+            Tc = np.asarray(color["extrinsics"]["T_color_depth"], dtype=np.float64).reshape(4, 4)
+            T_depth_color = np.linalg.inv(Tc)
+            rec.log(
+                paths.color_camera(self.rig, cam),
+                rr.Transform3D(translation=T_depth_color[:3, 3], mat3x3=T_depth_color[:3, :3]),
+                static=True,
+            )
+            kc = color["intrinsics"]
+            Kc = np.array([[kc["fx"], 0.0, kc["cx"] + 0.5], [0.0, kc["fy"], kc["cy"] + 0.5], [0, 0, 1]])  # fmt: skip
+            rec.log(
+                f"{paths.color_camera(self.rig, cam)}/image",
+                rr.Pinhole(
+                    image_from_camera=Kc, resolution=[color["width"], color["height"]],
+                    camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.2,
+                ),
+                static=True,
+            )  # fmt: skip
+            self._color[cam] = (Tc, kc, int(color["width"]), int(color["height"]))
+        else:
+            self._color.pop(cam, None)
+        if new_camera or (cam in self._color) != (cam in self._blueprint_color):
+            if new_camera:
+                self._cameras.append(cam)
+            self._blueprint_color = set(self._color)
             self.recording.send_blueprint(self._blueprint())
 
     def _rays_for(self, cam: str, shape: tuple[int, ...]) -> _Rays | None:
@@ -373,21 +418,57 @@ class RigLogger:
                 rr.DepthImage(frame.depth, meter=1.0 / frame.depth_scale),
             )
         if stage == "raw" and frame.ir is not None:
-            rec.log(paths.ir(self.rig, cam), rr.Image(frame.ir, color_model="L"))
+            model = "RGB" if frame.ir.ndim == 3 else "L"  # the left imager's colour mode
+            rec.log(paths.ir(self.rig, cam), rr.Image(frame.ir, color_model=model))
+        aligned = frame.color is not None and frame.color_aligned
+        if stage == "raw" and frame.color is not None:
+            rec.log(paths.color(self.rig, cam, aligned), rr.Image(frame.color, color_model="RGB"))
         if frame.depth is None:
             return
         rays = self._rays_for(cam, frame.depth.shape)
         if rays is None:
             return  # no calibration yet
         points, valid = backproject(frame.depth, frame.depth_scale, rays, self.step)
-        colors = None
-        if frame.ir is not None and frame.ir.shape == frame.depth.shape:
-            grey = frame.ir[:: self.step, :: self.step][valid]  # (N,)
-            colors = np.repeat(grey[:, None], 3, axis=1)  # (N, 3)
+        colors = self._cloud_colors(frame, points, valid, aligned)
         rec.log(
             paths.cloud(self.rig, cam, stage),
             rr.Points3D(points, colors=colors, radii=rr.Radius.ui_points(1.0)),
         )
+
+    def _cloud_colors(
+        self,
+        frame: CameraFrame,
+        points: npt.NDArray[np.float32],
+        valid: npt.NDArray[np.bool_],
+        aligned: bool,
+    ) -> npt.NDArray[np.uint8] | None:
+        """Colours of the cloud's points `(N, 3)`: the RGB camera's where it sees them (its
+        image projected through its own lens and pose), else the left imager's colour, else
+        the grey IR."""
+        step, depth = self.step, frame.depth
+        assert depth is not None
+        if frame.color is not None and aligned:
+            return np.ascontiguousarray(frame.color[::step, ::step][valid])
+        out = None
+        if frame.ir is not None and frame.ir.shape[:2] == depth.shape:
+            sub = frame.ir[::step, ::step][valid]  # (N,) or (N, 3)
+            out = sub if sub.ndim == 2 else np.repeat(sub[:, None], 3, axis=1)
+        lens = self._color.get(frame.camera)
+        if frame.color is None or lens is None or not len(points):
+            return out
+        T, k, width, height = lens
+        sx, sy = frame.color.shape[1] / width, frame.color.shape[0] / height
+        p = points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]  # (N, 3) colour camera
+        z = np.where(p[:, 2] > 1e-6, p[:, 2], np.inf)
+        u = np.floor((k["fx"] * p[:, 0] / z + k["cx"]) * sx + 0.5).astype(np.int64)
+        v = np.floor((k["fy"] * p[:, 1] / z + k["cy"]) * sy + 0.5).astype(np.int64)
+        h, w = frame.color.shape[:2]
+        seen = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        if out is None:
+            out = np.full((len(points), 3), 64, np.uint8)  # unseen by the RGB camera: dark
+        out = np.array(out, dtype=np.uint8)
+        out[seen] = frame.color[v[seen], u[seen]]
+        return out
 
     def _log_item(self, item: _SetItem | _DenoisedItem) -> None:
         rr, rec = self._rr, self.recording

@@ -37,6 +37,7 @@ class _PendingSet:
     first_seen: float
     depth: dict[str, ImageMessage] = field(default_factory=dict)
     ir: dict[str, ImageMessage] = field(default_factory=dict)
+    color: dict[str, ImageMessage] = field(default_factory=dict)  # the RGB cameras'
     frameset: dict[str, Any] | None = None
 
     def complete(self) -> bool:
@@ -152,6 +153,10 @@ class ZenohRigView:
             if meta["stage"] != "raw":
                 return
             self._ir.setdefault(cam, deque(maxlen=32)).append((set_id, msg.image))
+        elif meta["stream"] == "color":
+            if self.logger.wants(set_id) and set_id not in self._done:
+                self._set(set_id, int(meta["t_sync_ns"])).color[cam] = msg
+            return
         elif meta["stream"] != "depth":
             return
         elif meta["stage"] == "denoised":
@@ -205,7 +210,7 @@ class ZenohRigView:
                     offsets[cam] = (int(f["t_sync_ns"]) - p.t_sync_ns) / 1e6
             frames = []
             for cam in sorted(set(p.depth) | set(p.ir)):
-                d, i = p.depth.get(cam), p.ir.get(cam)
+                d, i, c = p.depth.get(cam), p.ir.get(cam), p.color.get(cam)
                 scale = float(d.meta["depth_scale"]) if d is not None else 0.001
                 frames.append(
                     CameraFrame(
@@ -214,6 +219,8 @@ class ZenohRigView:
                         scale,
                         i.image if i is not None else None,
                         offsets.get(cam),
+                        color=c.image if c is not None else None,
+                        color_aligned=c is not None and bool(c.meta.get("aligned")),
                     )
                 )
             if frames:
@@ -271,6 +278,7 @@ def view_service(
             "*/depth/raw": 32,
             "*/depth/denoised": 16,
             "*/ir": 32,
+            "*/color": 32,
             "*/info": 16,
             "frameset": 32,
             "status": 4,

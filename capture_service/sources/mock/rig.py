@@ -489,6 +489,7 @@ class MockCamera(CameraSource):
                     t_device_ns=t_color,
                     t_global_ns=t_global + t_color - t_device,
                     offset_ns=t_color - t_device,
+                    aligned=self._align is not None,
                 )
             return Frame(
                 camera=self.name,
