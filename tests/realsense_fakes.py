@@ -20,6 +20,13 @@ from capture_service.sources.realsense.devices import ChangeCounter
 from capture_service.sources.realsense.sdk import load_sdk
 
 MODES = ((640, 360, 30), (1280, 720, 30), (848, 480, 30), (848, 480, 60), (848, 480, 90))
+COLOR_MODES = ((640, 360, 30), (1280, 720, 30), (640, 480, 30))  # some of the RGB camera's
+# depth to colour: the RGB camera 15 mm along x, turned by 0.2 degrees about y
+_A = np.radians(0.2)
+T_COLOR_DEPTH = np.array([
+    [np.cos(_A), 0.0, np.sin(_A), 0.015], [0.0, 1.0, 0.0, 0.0002],
+    [-np.sin(_A), 0.0, np.cos(_A), 0.0003], [0.0, 0.0, 0.0, 1.0],
+])  # fmt: skip
 USB2_MODES = ((640, 360, 15), (640, 360, 6), (848, 480, 15))
 
 
@@ -30,6 +37,13 @@ def depth_pattern(serial: str, number: int, width: int, height: int) -> np.ndarr
     depth = rng.integers(500, 6000, size=(height, width), dtype=np.uint16)
     depth[rng.random((height, width)) < 0.3] = 0
     return depth
+
+
+def color_pattern(serial: str, number: int, width: int, height: int) -> np.ndarray:
+    seed = int(hashlib.sha256(serial.encode()).hexdigest()[:8], 16)
+    return np.random.default_rng([seed, number, 2]).integers(
+        0, 256, size=(height, width, 3), dtype=np.uint8
+    )
 
 
 def ir_pattern(serial: str, number: int, width: int, height: int) -> np.ndarray:
@@ -51,12 +65,20 @@ class FakeD415:
         usb: str = "3.2",
         modes: tuple[tuple[int, int, int], ...] = MODES,
         clock_offset_ms: float = 0.0,
+        color: tuple[int, int] | None = None,
+        ir_rgb: bool = False,
+        color_phase_ms: float = 7.0,
     ) -> None:
+        """`color`: the RGB camera streams at this (width, height), its frames `color_phase_ms`
+        after each depth capture on the device's clock (not triggered with depth), with a
+        counter of its own; `ir_rgb`: the left imager streams RGB8 instead of Y8."""
         rs = load_sdk()
         self.rs = rs
         self.serial = serial
         self.width, self.height, self.fps = width, height, fps
         self.clock_offset_ms = clock_offset_ms
+        self.color, self.ir_rgb, self.color_phase_ms = color, ir_rgb, color_phase_ms
+        self.color_sent: dict[int, np.ndarray] = {}  # colour frame number -> pixels
         self.device = rs.software_device()
         for info, value in (
             (rs.camera_info.name, "Intel RealSense D415"),
@@ -70,9 +92,10 @@ class FakeD415:
         self.profiles: dict[tuple[str, int, int, int], Any] = {}
         uid = 0
         for w, h, f in modes:
+            ir_format, ir_bpp = (rs.format.rgb8, 3) if ir_rgb else (rs.format.y8, 1)
             for kind, stream, index, fmt, bpp in (
                 ("depth", rs.stream.depth, 0, rs.format.z16, 2),
-                ("ir", rs.stream.infrared, 1, rs.format.y8, 1),
+                ("ir", rs.stream.infrared, 1, ir_format, ir_bpp),
             ):
                 vs = rs.video_stream()
                 vs.type, vs.index, vs.uid = stream, index, uid
@@ -85,6 +108,23 @@ class FakeD415:
         self.sensor.add_option(rs.option.visual_preset, rs.option_range(0, 5, 1, 0), True)
         self.sensor.add_option(rs.option.emitter_enabled, rs.option_range(0, 1, 1, 1), True)
         self.sensor.add_option(rs.option.global_time_enabled, rs.option_range(0, 1, 1, 1), True)
+        if color is not None:
+            self.color_sensor = self.device.add_sensor("RGB Camera")
+            for w, h, f in COLOR_MODES:
+                vs = rs.video_stream()
+                vs.type, vs.index, vs.uid = rs.stream.color, 0, uid
+                vs.width, vs.height, vs.fps, vs.bpp, vs.fmt = w, h, f, 3, rs.format.rgb8
+                vs.intrinsics = self._intrinsics(w, h, fx_share=0.7225)  # its own, wider lens
+                self.profiles[("color", w, h, f)] = self.color_sensor.add_video_stream(vs)
+                uid += 1
+            e = rs.extrinsics()
+            e.rotation = T_COLOR_DEPTH[:3, :3].T.reshape(-1).tolist()  # column-major
+            e.translation = T_COLOR_DEPTH[:3, 3].tolist()
+            for key, depth_profile in self.profiles.items():
+                if key[0] == "depth":
+                    for ckey, cprofile in self.profiles.items():
+                        if ckey[0] == "color":
+                            depth_profile.register_extrinsics_to(cprofile, e)
         self.device.create_matcher(rs.matchers.di)
         self.number = 0
         self.injected: list[int] = []  # frame numbers the SDK accepted
@@ -97,14 +137,18 @@ class FakeD415:
 
     def pixels(self, number: int) -> tuple[np.ndarray, np.ndarray]:
         w, h = self.width, self.height
+        if self.ir_rgb:
+            return depth_pattern(self.serial, number, w, h), color_pattern(
+                self.serial, number + 1_000_000, w, h
+            )
         return depth_pattern(self.serial, number, w, h), ir_pattern(self.serial, number, w, h)
 
     @staticmethod
-    def _intrinsics(w: int, h: int) -> Any:
+    def _intrinsics(w: int, h: int, fx_share: float = 0.7375) -> Any:
         rs = load_sdk()
         k = rs.intrinsics()
         k.width, k.height = w, h
-        k.fx = k.fy = 0.7375 * w
+        k.fx = k.fy = fx_share * w
         k.ppx, k.ppy = w / 2 - 0.5, h / 2 - 0.5
         k.model = rs.distortion.brown_conrady
         k.coeffs = [0.0] * 5
@@ -121,7 +165,7 @@ class FakeD415:
         t_ms = self.t_ms(number)
         self.sensor.set_metadata(rs.frame_metadata_value.sensor_timestamp, round(t_ms * 1000))
         self.sensor.set_metadata(rs.frame_metadata_value.frame_counter, number)
-        for kind, arr, bpp in (("depth", depth, 2), ("ir", ir, 1)):
+        for kind, arr, bpp in (("depth", depth, 2), ("ir", ir, 3 if self.ir_rgb else 1)):
             self._keep.append(arr)
             frame = rs.software_video_frame()
             frame.pixels = arr
@@ -132,10 +176,33 @@ class FakeD415:
             frame.frame_number = number
             frame.profile = self.profiles[(kind, w, h, f)].as_video_stream_profile()
             self.sensor.on_video_frame(frame)
+        if self.color is not None:
+            self._inject_color(number, t_ms + self.color_phase_ms)
         if self.sync_mode_at_first_frame is None:
             self.sync_mode_at_first_frame = self.sensor.get_option(rs.option.inter_cam_sync_mode)
             self.preset_at_first_frame = self.sensor.get_option(rs.option.visual_preset)
         self.injected.append(number)
+
+    def _inject_color(self, number: int, t_ms: float) -> None:
+        """The RGB camera's frame of its own counter (depth's + 100), on the same clock."""
+        rs = self.rs
+        assert self.color is not None
+        w, h = self.color
+        cnumber = number + 100
+        image = color_pattern(self.serial, cnumber, w, h)
+        self._keep.append(image)
+        self.color_sensor.set_metadata(rs.frame_metadata_value.sensor_timestamp, round(t_ms * 1000))
+        self.color_sensor.set_metadata(rs.frame_metadata_value.frame_counter, cnumber)
+        frame = rs.software_video_frame()
+        frame.pixels = image
+        frame.stride, frame.bpp = w * 3, 3
+        frame.timestamp = t_ms
+        frame.domain = rs.timestamp_domain.hardware_clock
+        frame.frame_number = cnumber
+        frame.profile = self.profiles[("color", w, h, self.fps)].as_video_stream_profile()
+        with contextlib.suppress(RuntimeError):  # the RGB camera is not streaming
+            self.color_sensor.on_video_frame(frame)
+            self.color_sent[cnumber] = image
 
     def start(self, own_thread: bool = True) -> None:
         """Inject captures at the frame rate (from a thread of its own unless in a FakeRig)."""

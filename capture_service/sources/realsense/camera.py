@@ -1,9 +1,16 @@
 """One RealSense camera, live or from a recording, behind the CameraSource interface.
 
-Depth (Z16) and the left infrared imager (Y8) are streamed from the stereo sensor into a frame
-queue. The two arrive as separate frames carrying the same frame counter; they are paired here
-by that counter, which also drops the repeated frames a playback can deliver and never pairs
-depth k with infrared k-1.
+Depth (Z16) and the left infrared imager (Y8, or RGB8 in its colour mode) are streamed from the
+stereo sensor into a frame queue. The two arrive as separate frames carrying the same frame
+counter; they are paired here by that counter, which also drops the repeated frames a playback
+can deliver and never pairs depth k with infrared k-1.
+
+With colour on, the RGB camera's sensor streams RGB8 into the same queue. It is not triggered
+by the sync cable, so its frames are paired with depth by time (`ColorPairing`, on the device's
+clock, which stamps both sensors): a depth frame waits until a colour frame of a later time has
+come (or `max_offset` plus a margin has passed), then takes the nearest colour frame within
+`max_offset`, each once at most. That holds each colour camera's depth back by up to about half
+a period. The RGB camera's intrinsics and the depth-to-colour extrinsics are the device's.
 """
 
 from __future__ import annotations
@@ -14,14 +21,15 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
 
+from capture_service.color import ColorPairing, DepthToColor
 from capture_service.config import CameraConfig
 from capture_service.errors import DeviceError
-from capture_service.frames import Backend, CameraInfo, Frame, Intrinsics
+from capture_service.frames import Backend, CameraInfo, ColorFrame, ColorInfo, Frame, Intrinsics
 from capture_service.sources.base import (
     CameraSource,
     DeviceLost,
@@ -32,6 +40,7 @@ from capture_service.sources.base import (
 from capture_service.sources.realsense.devices import (
     DeviceDescription,
     DeviceDirectory,
+    color_sensor,
     describe,
     stereo_sensor,
 )
@@ -45,6 +54,8 @@ _POLL_MS = 100
 _REPEAT_WINDOW = 3
 # after this many failed tries in a row, wait this long (or for a device change) between tries
 _SLOW_RETRY_S = 10.0
+# a depth frame waits at most this long past `max_offset` for a later colour frame
+_COLOR_WAIT_NS = 50_000_000
 
 
 @dataclass
@@ -68,6 +79,26 @@ def _profile_for(sensor: Any, stream: Any, fmt: Any, width: int, height: int, fp
         if v.width() == width and v.height() == height and left:
             return p
     return None
+
+
+def _color_profile(sensor: Any, width: int, height: int, fps: int) -> Any:
+    rs = load_sdk()
+    for p in sensor.get_stream_profiles():
+        if p.stream_type() == rs.stream.color and p.format() == rs.format.rgb8 and p.fps() == fps:
+            v = p.as_video_stream_profile()
+            if v.width() == width and v.height() == height:
+                return p
+    return None
+
+
+def _extrinsics(from_profile: Any, to_profile: Any) -> npt.NDArray[np.float64]:
+    """The device's rigid transform between two streams as a 4x4 (librealsense's rotation is
+    column-major)."""
+    e = from_profile.get_extrinsics_to(to_profile)
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(e.rotation, dtype=np.float64).reshape(3, 3).T
+    T[:3, 3] = e.translation
+    return T
 
 
 def _intrinsics(profile: Any) -> Intrinsics:
@@ -115,6 +146,13 @@ class RealSenseCamera(CameraSource):
         self.hardware_resets = 0
         self.unpaired = 0  # frames whose partner never came
         self.repeated = 0  # frames delivered twice (playback)
+        color = cam.color
+        max_ms = color.max_offset_ms if color.max_offset_ms is not None else 500.0 / cam.fps
+        self.color_pairing = ColorPairing(int(max_ms * 1e6)) if color.rgb else None
+        self._color_sensor: Any = None
+        self._held: list[Frame] = []  # depth frames waiting for a later colour frame
+        self._newest_color_ns: int | None = None  # device time of the last colour frame
+        self._align: DepthToColor | None = None
         self.info = self._probe()
 
     # --- what the device is ------------------------------------------------------------------
@@ -166,7 +204,8 @@ class RealSenseCamera(CameraSource):
         sensor = stereo_sensor(device)
         self._check_device(device, sensor, desc)
         depth, _ = self.stream_profiles(sensor, desc)
-        return self._info(sensor, depth, desc)
+        color = self.color_stream(device, desc)
+        return self._info(sensor, depth, desc, color[1] if color else None)
 
     def _check_device(self, device: Any, sensor: Any, desc: DeviceDescription) -> None:
         rs = self._rs
@@ -198,17 +237,52 @@ class RealSenseCamera(CameraSource):
 
     def stream_profiles(self, sensor: Any, desc: DeviceDescription) -> tuple[Any, Any]:
         rs, c = self._rs, self.cam
+        ir_fmt, ir_name = (rs.format.rgb8, "RGB8") if c.color.ir_rgb else (rs.format.y8, "Y8")
         depth = _profile_for(sensor, rs.stream.depth, rs.format.z16, c.width, c.height, c.fps)
-        ir = _profile_for(sensor, rs.stream.infrared, rs.format.y8, c.width, c.height, c.fps)
+        ir = _profile_for(sensor, rs.stream.infrared, ir_fmt, c.width, c.height, c.fps)
         if depth is None or ir is None:
             raise DeviceError(
                 f"camera {self.name} ({desc.serial}): {c.width}x{c.height}@{c.fps} depth Z16 + "
-                f"infrared Y8 is not offered by the device (USB {desc.usb_type}); it offers: "
+                f"infrared {ir_name} is not offered by the device (USB {desc.usb_type}); it offers: "
                 f"{desc.mode_text()}"
             )
         return depth, ir
 
-    def _info(self, sensor: Any, depth_profile: Any, desc: DeviceDescription) -> CameraInfo:
+    def color_stream(self, device: Any, desc: DeviceDescription) -> tuple[Any, Any] | None:
+        """The RGB camera's sensor and its RGB8 profile, None with colour off; DeviceError
+        when the device has no such mode."""
+        c = self.cam.color
+        if not c.rgb:
+            return None
+        sensor = color_sensor(device)
+        profile = (
+            None if sensor is None else _color_profile(sensor, c.width, c.height, self.cam.fps)
+        )
+        if profile is None:
+            offered = sorted({
+                f"{p.as_video_stream_profile().width()}x{p.as_video_stream_profile().height()}@{p.fps()}"
+                for p in (sensor.get_stream_profiles() if sensor is not None else [])
+                if p.stream_type() == self._rs.stream.color and p.format() == self._rs.format.rgb8
+            })  # fmt: skip
+            raise DeviceError(
+                f"camera {self.name} ({desc.serial}): the RGB camera offers no RGB8 "
+                f"{c.width}x{c.height}@{self.cam.fps} (it offers: {', '.join(offered) or 'none'}); "
+                "set color.width and color.height to one of them, or turn color.rgb off"
+            )
+        return sensor, profile
+
+    def _info(
+        self, sensor: Any, depth_profile: Any, desc: DeviceDescription, color_profile: Any = None
+    ) -> CameraInfo:
+        color = None
+        if color_profile is not None:
+            c = self.cam.color
+            color = ColorInfo(
+                width=c.width, height=c.height, fps=self.cam.fps,
+                intrinsics=_intrinsics(color_profile),
+                T_color_depth=_extrinsics(depth_profile, color_profile),
+                aligned=c.align, genlocked=False, readout_ms=0.0,
+            )  # fmt: skip
         return CameraInfo(
             name=self.name,
             serial=desc.serial,
@@ -225,6 +299,8 @@ class RealSenseCamera(CameraSource):
             usb_type=desc.usb_type,
             recording=self._recording_name(),
             calibration=self.calibration_source,
+            color=color,
+            ir_format="rgb8" if self.cam.color.ir_rgb else "y8",
         )
 
     def _recording_name(self) -> str:
@@ -335,13 +411,22 @@ class RealSenseCamera(CameraSource):
         sensor = stereo_sensor(device)
         desc = describe(device)
         depth, ir = self.stream_profiles(sensor, desc)
+        color = self.color_stream(device, desc)
         self.configure(device, sensor)
         self._depth_scale = self._scale_of(sensor)
-        self.info = self._info(sensor, depth, desc)
-        queue = self._rs.frame_queue(16, keep_frames=False)
+        self.info = self._info(sensor, depth, desc, color[1] if color else None)
+        ci = self.info.color
+        self._align = (
+            DepthToColor(self.info.intrinsics, ci.intrinsics, ci.T_color_depth)
+            if ci is not None and ci.aligned
+            else None
+        )
+        queue = self._rs.frame_queue(32 if color else 16, keep_frames=False)
         with self._lock:
             self._sensor, self._queue = sensor, queue
             self._pending.clear()
+            self._held.clear()
+            self._newest_color_ns = None
             self._last_number = None
             self._clock.reset()
         sensor.open([depth, ir])
@@ -350,6 +435,16 @@ class RealSenseCamera(CameraSource):
         except RuntimeError:
             sensor.close()
             raise
+        if color is not None:
+            csensor, cprofile = color
+            try:
+                csensor.open(cprofile)
+                csensor.start(queue)
+            except RuntimeError:
+                for step in (sensor.stop, sensor.close):
+                    step()
+                raise
+            self._color_sensor = csensor
 
     def wait_before_retry(self, delay_s: float, stop: threading.Event) -> None:
         if self.failures >= self.cam.realsense.open_attempts:
@@ -379,9 +474,17 @@ class RealSenseCamera(CameraSource):
                 raise DeviceLost("not streaming")
             ok, sdk_frame = queue.try_wait_for_frame(_POLL_MS)
             if not ok:
+                held = self._release()
+                if held is not None:
+                    return held
                 self._check_alive(timeout_s, deadline)
                 continue
             frame = self._take(sdk_frame)
+            if frame is not None and self.color_pairing is not None:
+                self._held.append(frame)
+                frame = None
+            if frame is None:
+                frame = self._release()
             if frame is not None:
                 return frame
             if time.monotonic() >= deadline:  # frames come, but no complete capture
@@ -404,6 +507,9 @@ class RealSenseCamera(CameraSource):
         rs = self._rs
         t_host = time.time_ns()
         stream = f.get_profile().stream_type()
+        if stream == rs.stream.color:
+            self._take_color(f)
+            return None
         kind = (
             "depth" if stream == rs.stream.depth else "ir" if stream == rs.stream.infrared else ""
         )
@@ -449,6 +555,44 @@ class RealSenseCamera(CameraSource):
             intrinsics=self.info.intrinsics,
         )
 
+    def _take_color(self, f: Any) -> None:
+        pairing = self.color_pairing
+        if pairing is None:
+            return
+        image = np.asanyarray(f.get_data()).copy()  # (h, w, 3); the SDK recycles its buffer
+        t = self._device_time_ns(f)
+        pairing.offer(t, (image, int(f.get_frame_number()), t))
+        self._newest_color_ns = (
+            t if self._newest_color_ns is None else max(t, self._newest_color_ns)
+        )
+
+    def _release(self) -> Frame | None:
+        """The oldest held depth frame once its colour is decided: a colour frame of a later
+        time has come (so none nearer can), or it waited max_offset and a margin."""
+        pairing = self.color_pairing
+        if pairing is None or not self._held:
+            return None
+        frame = self._held[0]
+        newest = self._newest_color_ns
+        waited = time.time_ns() - frame.t_host_ns
+        if (
+            newest is None or newest < frame.t_device_ns
+        ) and waited < pairing.max_offset_ns + _COLOR_WAIT_NS:
+            return None
+        self._held.pop(0)
+        got = pairing.take(frame.t_device_ns)
+        if got is not None:
+            item, offset = got
+            image, number, t_color = cast(tuple[npt.NDArray[np.uint8], int, int], item)
+            if self._align is not None:
+                image = self._align.align(frame.depth, frame.depth_scale, image)
+            frame.color = ColorFrame(
+                image=image, frame_number=number, t_device_ns=t_color,
+                t_global_ns=frame.t_global_ns + offset, offset_ns=offset,
+                aligned=self._align is not None,
+            )  # fmt: skip
+        return frame
+
     def _device_time_ns(self, f: Any) -> int:
         rs = self._rs
         md = rs.frame_metadata_value
@@ -466,15 +610,18 @@ class RealSenseCamera(CameraSource):
     def disconnect(self) -> None:
         with self._lock:
             sensor, self._sensor, self._queue = self._sensor, None, None
+            csensor, self._color_sensor = self._color_sensor, None
             self._pending.clear()
+            self._held.clear()
         self._first = None
-        if sensor is None:
-            return
-        for step in (sensor.stop, sensor.close):
-            try:
-                step()
-            except RuntimeError as exc:  # already stopped, or the device is gone
-                log.debug("%s: %s: %s", self.name, step.__name__, exc)
+        for s in (csensor, sensor):
+            if s is None:
+                continue
+            for step in (s.stop, s.close):
+                try:
+                    step()
+                except RuntimeError as exc:  # already stopped, or the device is gone
+                    log.debug("%s: %s: %s", self.name, step.__name__, exc)
 
     def interrupt(self) -> None:
         self._interrupted.set()

@@ -74,6 +74,15 @@ def stereo_sensor(device: Any) -> Any:
     raise LookupError("the device has no depth sensor")
 
 
+def color_sensor(device: Any) -> Any | None:
+    """The sensor that streams the RGB camera (`stream.color`), or None."""
+    rs = load_sdk()
+    for sensor in device.query_sensors():
+        if any(p.stream_type() == rs.stream.color for p in sensor.get_stream_profiles()):
+            return sensor
+    return None
+
+
 def stream_modes(sensor: Any) -> tuple[StreamMode, ...]:
     modes = set()
     for p in sensor.get_stream_profiles():
