@@ -244,7 +244,7 @@ def test_every_form_trains_and_keeps_holes_out(form):
         assert torch.allclose(net(noisy, mask) * mask, net(garbage, mask) * mask, atol=1e-5)
 
 
-@pytest.mark.parametrize("form", ["residual", "filtered", "chain"])
+@pytest.mark.parametrize("form", ["residual", "filtered", "chain", "guarded"])
 def test_the_new_forms_export_and_match_onnxruntime(tmp_path, form):
     torch.manual_seed(1)
     net = DenoiserNet(ndf=4, form=form).eval()
@@ -362,3 +362,42 @@ def test_the_chain_form_keeps_its_graph_width_dynamic(tmp_path):
         with torch.no_grad():
             ref = net(noisy, mask).numpy()
         assert np.abs(out - ref).max() < 1e-4
+
+
+def _edge_scene() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A box at 1.5 m in front of a wall at 3 m, small noise, every pixel valid, and one
+    flying pixel on the box's edge line (halfway between the surfaces, no neighbour near)."""
+    g = torch.Generator().manual_seed(3)
+    depth = torch.full((1, 1, 40, 48), 3.0)
+    depth[..., 12:28, 16:32] = 1.5
+    depth = depth * (1 + 0.002 * torch.randn(depth.shape, generator=g))
+    depth[..., 20, 16] = 2.25
+    return depth, torch.ones_like(depth), classical_chain(depth, torch.ones_like(depth))
+
+
+def test_the_guarded_form_keeps_edge_pixels_that_agree_with_a_neighbour_on_their_surface():
+    """However wild the learned correction, a pixel at a depth edge with a neighbour within
+    2 % of its depth ends within 2 % of the smoothed depth; the same weights in the chain
+    form move such pixels further (so the rule, not the weights, keeps them); a flying pixel
+    with no such neighbour still gets the correction."""
+    depth, mask, base = _edge_scene()
+    torch.manual_seed(5)
+    chain = DenoiserNet(ndf=4, form="chain").eval()
+    with torch.no_grad():
+        chain.net.dec1_1.conv.weight.normal_(0, 0.5)
+    guarded = DenoiserNet(ndf=4, form="guarded").eval()
+    guarded.load_state_dict(chain.state_dict())
+    with torch.no_grad():
+        free, held = chain(depth, mask), guarded(depth, mask)
+    d_n = neighbours(depth, 1)
+    at_edge = d_n.amax(1, keepdim=True) - d_n.amin(1, keepdim=True) > 0.04 * depth
+    at_edge[..., [0, -1], :] = at_edge[..., :, [0, -1]] = False  # zeros beyond the border
+    agrees = ((d_n - depth).abs() < 0.02 * depth).sum(1, keepdim=True) > 1  # besides itself
+    kept = at_edge & agrees
+    assert kept.sum() > 50
+    assert ((held - base).abs()[kept] <= 0.02 * depth[kept] + 1e-5).all()
+    assert ((free - base).abs()[kept] > 0.02 * depth[kept]).sum() > 10
+    fly = (..., 20, 16)
+    assert not agrees[fly] and at_edge[fly]
+    assert held[fly] == free[fly] and abs(float(held[fly] - depth[fly])) > 0.05
+    assert torch.equal(held[~at_edge], free[~at_edge])  # off edges the forms are the same

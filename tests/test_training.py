@@ -146,3 +146,19 @@ def test_the_supervised_loss_weighs_rims_and_edges_and_keeps_flying_pixels_apart
     # and it no longer counts in the others' mean
     assert float(base) == pytest.approx(0.5 * 0.01**2 / 0.05, rel=1e-3)
     assert float(with_fly) == pytest.approx(float(base) + 0.2 * (0.5 - 0.025), rel=1e-3)
+
+
+def test_a_run_can_start_from_a_network_of_another_form_with_the_same_weights(tmp_path):
+    """`guarded` is `chain` with a fixed rule on its output: a chain run's weights start a
+    guarded run as they are; a form whose weights do not fit is refused in one line."""
+    chain = tmp_path / "chain.pt"
+    train(chain, TrainSettings(**TINY | {"steps": 2}))
+    guarded = tmp_path / "guarded.pt"
+    history = train(
+        guarded, TrainSettings(**TINY | {"steps": 0, "form": "guarded", "init": str(chain)})
+    )
+    assert [r["form"] for r in history["runs"]] == ["chain", "guarded"]
+    a, b = weights(chain), weights(guarded)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(UserError, match="pass --form chain"):
+        train(tmp_path / "f.pt", TrainSettings(**TINY | {"form": "filtered", "init": str(chain)}))

@@ -34,6 +34,10 @@ FORM_DESCRIPTIONS = {
         "towards the median, and a residual; the correction starts at zero"
     ),
 }
+FORM_DESCRIPTIONS["guarded"] = FORM_DESCRIPTIONS["chain"] + (
+    "; then a fixed rule: at a depth edge (valid 3x3 range over 4 % of the depth), a pixel "
+    "with a valid neighbour within 2 % of its depth stays within 2 % of the smoothed depth"
+)
 
 
 def save_checkpoint(model: DenoiserNet, path: Path, training: dict[str, Any] | None = None,

@@ -29,6 +29,12 @@ crops other sizes).
   an invalid one, and outputs gates on the differences to the 8 neighbours of the chain,
   blends towards the input (detail the smoother flattens) and towards the median (flying
   pixels), and a residual; all start at zero, so an untrained model is the chain.
+- `guarded`: the chain form with a fixed rule on its output (`edge_guard`): at a depth edge,
+  a pixel that agrees with a valid neighbour (within 2 % of its depth) is a measurement of
+  its own surface, not a flying pixel, and stays within that much of the smoothed depth.
+  Snapping such a pixel to the other side costs the whole depth jump; without the rule the
+  network learned to move every edge pixel. Unsupported edge pixels (flying ones) and
+  everything off edges get the network's correction as in `chain`. Same weights as `chain`.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 MULTIPLE = 8  # three stride-2 stages
-FORMS = ("direct", "residual", "filtered", "chain")
+FORMS = ("direct", "residual", "filtered", "chain", "guarded")
 RESIDUAL_SCALE = 0.02  # a correction output of 1 moves the depth by 2 % of the mean depth
 FILTER_RADIUS = 2  # the filter's and the gates' 5x5 window
 FILTER_RANGE = 0.02  # the filter's range weight: depth differences relative to the depth
@@ -47,6 +53,9 @@ FILTER_PASSES = 2
 CHAIN_PASSES = 8  # 3x3 edge-stopping passes in the disparity domain
 CHAIN_SIGMA_PX = 0.25  # their range scale, in disparity pixels
 CHAIN_RIM_LEVELS = 3  # distance-to-invalid channels: valid after 1, 2, 3 erosions
+# the guarded form's rule (see `edge_guard`)
+GUARD_AGREE = 0.02  # a neighbour within this share of the depth agrees with the pixel
+GUARD_EDGE_SPAN = 0.04  # a valid 3x3 depth range above this share of the depth is an edge
 # f · baseline of a D415 at width W: f = W / (2 tan(HFOV / 2)), HFOV 65 deg, baseline 55 mm
 D415_FB_PER_WIDTH = 0.055 / (2 * 0.6371)
 
@@ -283,6 +292,21 @@ def classical_chain(depth: Tensor, mask: Tensor) -> Tensor:
     return disparity_smooth(depth, mask, _fb(depth))
 
 
+def edge_guard(out: Tensor, base: Tensor, depth: Tensor, mask: Tensor) -> Tensor:
+    """`out` held within `GUARD_AGREE` of `base` (relative to the input depth) at the pixels
+    where the input's valid 3x3 range exceeds `GUARD_EDGE_SPAN` of the depth (an edge) and at
+    least one valid neighbour lies within `GUARD_AGREE` of the pixel (a surface, not a
+    flying pixel); `out` elsewhere. All `(N, 1, H, W)` metres, zero where `mask` is."""
+    d_n, m_n = neighbours(depth, 1), neighbours(mask, 1)  # (N, 9, H, W)
+    tol = GUARD_AGREE * depth
+    agree = (m_n * ((d_n - depth).abs() < tol).to(depth.dtype)).sum(1, keepdim=True) - mask
+    far = (d_n * m_n).amax(1, keepdim=True)
+    near = torch.where(m_n > 0, d_n, torch.full_like(d_n, 1e4)).amin(1, keepdim=True)
+    held = (far - near > GUARD_EDGE_SPAN * depth) & (agree > 0.5) & (mask > 0)
+    clamped = torch.minimum(torch.maximum(out, base - tol), base + tol)
+    return torch.where(held, clamped, out) * mask
+
+
 def _mean_depth(depth: Tensor, mask: Tensor) -> Tensor:
     """Each image's mean valid depth `(N, 1, 1, 1)`, 1 m for an empty image."""
     count = mask.sum((2, 3), keepdim=True)
@@ -303,7 +327,7 @@ class DenoiserNet(nn.Module):
         k = (2 * FILTER_RADIUS + 1) ** 2
         c_in, c_out = {
             "direct": (1, 1), "residual": (1, 1), "filtered": (2, k),
-            "chain": (3 + CHAIN_RIM_LEVELS, 11),
+            "chain": (3 + CHAIN_RIM_LEVELS, 11), "guarded": (3 + CHAIN_RIM_LEVELS, 11),
         }[form]  # fmt: skip
         self.net = PartialUNet(ndf, c_in, c_out)
         if form != "direct":  # start as the identity (residual) or the filter (filtered)
@@ -323,11 +347,11 @@ class DenoiserNet(nn.Module):
             out = depth_p + mask_p * s * RESIDUAL_SCALE * correction
         elif self.form == "filtered":
             out = self._filtered(depth_p, mask_p)
-        else:
-            out = self._chain(depth_p, mask_p, _fb(depth))  # the unpadded width's f · b
+        else:  # the unpadded width's f · b
+            out = self._chain(depth_p, mask_p, _fb(depth), guard=self.form == "guarded")
         return out[..., :h, :w]
 
-    def _chain(self, depth: Tensor, mask: Tensor, fb: Tensor) -> Tensor:
+    def _chain(self, depth: Tensor, mask: Tensor, fb: Tensor, guard: bool) -> Tensor:
         fp32 = torch.autocast(device_type=depth.device.type, enabled=False)
         with fp32:  # the chain and the final sum in float32, as in `_filtered`
             depth, mask = depth.float(), mask.float()
@@ -348,7 +372,8 @@ class DenoiserNet(nn.Module):
             moved = (out[:, :8] * diffs).sum(1, keepdim=True)
             blends = out[:, 8:9] * (depth - base) + out[:, 9:10] * (median - base)
             residual = out[:, 10:11] * scale
-            return (base + moved + blends + residual) * mask
+            denoised = (base + moved + blends + residual) * mask
+            return edge_guard(denoised, base, depth, mask) if guard else denoised
 
     def _filtered(self, depth: Tensor, mask: Tensor) -> Tensor:
         # the filter and the final sum stay in float32 under bf16 autocast: bfloat16 keeps

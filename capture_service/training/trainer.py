@@ -228,6 +228,17 @@ def _machine() -> str:
     return f"{platform.machine()}, {os.cpu_count()} cores, CPU, torch {torch.__version__}"
 
 
+def _reformed(model: DenoiserNet, form: str, init: str) -> DenoiserNet:
+    """`model`'s weights in a network of another form with the same parameters (`chain` and
+    `guarded`); a clear error for forms whose weights do not fit."""
+    other = DenoiserNet(model.net.ndf, form)
+    try:
+        other.load_state_dict(model.state_dict())
+    except RuntimeError:
+        raise UserError(f"{init} is a {model.form!r} network; pass --form {model.form}") from None
+    return other
+
+
 def _describe_data(s: TrainSettings) -> str:
     from capture_service.sources.mock.worlds import TRAIN_FAMILIES, TRAIN_NOISE
 
@@ -293,7 +304,7 @@ def train(
         if s.init:
             model, init_ckpt = load_checkpoint(Path(s.init))
             if model.form != s.form:
-                raise UserError(f"{s.init} is a {model.form!r} network; pass --form {model.form}")
+                model = _reformed(model, s.form, s.init)
             previous = init_ckpt["training"]
             history = {"runs": [dict(r) for r in previous.get("runs", [previous])]}
             if "curve" in init_ckpt and "curve" not in history["runs"][-1]:
