@@ -36,7 +36,7 @@ from capture_service.denoise.report import (
     write_report,
 )
 from capture_service.denoise.runtime import Denoiser
-from capture_service.denoise.stage import DepthDenoiser
+from capture_service.denoise.stage import DepthDenoiser, close_denoiser
 from capture_service.denoise.tuning import DEFAULT_GRIDS, tune_defaults
 from capture_service.errors import UserError
 from capture_service.frames import Intrinsics
@@ -253,9 +253,7 @@ def run(
             figure.append(FigureFrame(f"real D415: {path.name}", depth, None, _outputs(depth, shown, path.name)))  # fmt: skip
     finally:
         for d in shown.values():
-            close = getattr(d, "close", None)
-            if callable(close):
-                close()
+            close_denoiser(d)
     results["real"] = real
     results["meta"]["seconds"] = round(time.perf_counter() - started, 1)
     write_report(results, out_dir, stem, figure)

@@ -52,7 +52,7 @@ from capture_service.denoise.quality import (
     prepare_reference,
     real_frame_checks,
 )
-from capture_service.denoise.stage import DepthDenoiser
+from capture_service.denoise.stage import DepthDenoiser, close_denoiser
 from capture_service.denoise.tuning import (
     DEPTH_SCALE_MM,
     MAKERS,
@@ -90,12 +90,6 @@ def tuned_method(tuned: TunedFilter) -> Method:
     return Method(tuned.name, "filter", lambda: make(params), params)
 
 
-def _close(denoiser: DepthDenoiser) -> None:
-    close = getattr(denoiser, "close", None)
-    if callable(close):
-        close()
-
-
 def evaluate_synthetic(frames: Sequence[EvalFrame], methods: Sequence[Method]) -> list[dict[str, Any]]:  # fmt: skip
     """The "synthetic" part of the results: every method on every (family, noise) group of
     `frames`, each sequence fed in order to a fresh denoiser per group."""
@@ -115,7 +109,7 @@ def evaluate_synthetic(frames: Sequence[EvalFrame], methods: Sequence[Method]) -
                 try:
                     acc, ms = run_denoiser(denoiser, members, refs)
                 finally:
-                    _close(denoiser)
+                    close_denoiser(denoiser)
                 ms_out = round(ms, 2)
             rows.append(_row(m, ms_out, metrics=acc.result()))
         out.append({"family": family, "noise": noise, "frames": len(members), "methods": rows})
@@ -148,7 +142,7 @@ def evaluate_real(
             est = denoiser.denoise(raw_mm, DEPTH_SCALE_MM, frame)
             ms = 1000 * (time.perf_counter() - t0)
         finally:
-            _close(denoiser)
+            close_denoiser(denoiser)
         rows.append(_row(m, round(ms, 2), checks=real_frame_checks(est, raw_mm, k)))
     return {"frame": frame, "methods": rows}
 

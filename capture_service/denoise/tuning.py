@@ -33,7 +33,7 @@ from capture_service.denoise.quality import (
     prepare_reference,
 )
 from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser, _Chain
-from capture_service.denoise.stage import DepthDenoiser
+from capture_service.denoise.stage import DepthDenoiser, close_denoiser
 from capture_service.frames import check_z16
 
 log = logging.getLogger(__name__)
@@ -345,9 +345,7 @@ def tune(
         try:
             acc, ms = run_denoiser(denoiser, frames, refs)
         finally:
-            close = getattr(denoiser, "close", None)
-            if callable(close):
-                close()
+            close_denoiser(denoiser)
         res = acc.result()
         if res["rmse_mm"] is None:
             raise ValueError("no pixel is valid in both raw and truth")
