@@ -12,6 +12,12 @@ finished and skipped. Counts cover the measured seconds only, after two seconds 
     python benchmarks/recording.py --seconds 10 --out benchmarks/results/recording.json
     python benchmarks/recording.py --seconds 10 --denoise --out benchmarks/results/recording_denoise.json
     python benchmarks/recording.py --seconds 10 --size 1280x720 --out benchmarks/results/recording_720p.json
+
+`--color WxH[,WxH]` measures colour instead: recording with zstd (the first of `--codecs`)
+without colour, then with every camera's RGB camera on at each size, back to back in one run.
+
+    python benchmarks/recording.py --seconds 4 --color 640x360,1280x720 --codecs zstd \
+        --out benchmarks/results/recording_color.json
 """
 
 from __future__ import annotations
@@ -41,10 +47,14 @@ def one_run(
     size: tuple[int, int] = (640, 360),
     denoise: bool = False,
     truth: bool = False,
+    color: tuple[int, int] | None = None,
 ) -> dict[str, Any]:
     config = default_mock_config()
     for cam in config.cameras:
         cam.width, cam.height = size
+        if color is not None:
+            cam.color.rgb = True
+            cam.color.width, cam.color.height = color
     config.denoiser.enabled = denoise
     config.mock.truth = truth
     if folder is not None:
@@ -87,6 +97,7 @@ def one_run(
         "publish_latency_ms_p50": None if p50 is None else round(p50, 2),
         "publish_latency_ms_p99": None if p99 is None else round(p99, 2),
         "cores": round((cpu1 - cpu0) / wall, 3),
+        "color": f"{color[0]}x{color[1]}" if color else None,
     }
     if rec is not None:
         result.update(
@@ -112,15 +123,25 @@ def main() -> None:
     parser.add_argument("--size", default="640x360", help="every camera's mode, WxH (30 fps)")
     parser.add_argument("--denoise", action="store_true", help="denoise as `run` does by default")  # fmt: skip
     parser.add_argument("--truth", action="store_true", help="also record the mock's clean depth")  # fmt: skip
+    parser.add_argument("--color", help="RGB sizes WxH,...: recording without and with colour")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     width, height = (int(v) for v in args.size.split("x"))
     kw: dict[str, Any] = {"size": (width, height), "denoise": args.denoise, "truth": args.truth}
     with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
-        runs = [one_run(args.seconds, None, **kw)]
-        for codec in args.codecs.split(","):
-            runs.append(one_run(args.seconds, Path(tmp) / f"rec-{codec}", codec, **kw))
+        if args.color:
+            codec = args.codecs.split(",")[0]
+            runs = [one_run(args.seconds, Path(tmp) / "rec-plain", codec, **kw)]
             print(runs[-1], flush=True)
+            for i, size in enumerate(args.color.split(",")):
+                cw, ch = (int(v) for v in size.split("x"))
+                runs.append(one_run(args.seconds, Path(tmp) / f"rec-color-{i}", codec, color=(cw, ch), **kw))  # fmt: skip
+                print(runs[-1], flush=True)
+        else:
+            runs = [one_run(args.seconds, None, **kw)]
+            for codec in args.codecs.split(","):
+                runs.append(one_run(args.seconds, Path(tmp) / f"rec-{codec}", codec, **kw))
+                print(runs[-1], flush=True)
     report = {
         "benchmark": "recording",
         "date": time.strftime("%Y-%m-%d"),

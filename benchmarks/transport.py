@@ -8,6 +8,13 @@ timestamp attachment and a bare callback subscriber. Latency is publish to hand-
 consumer, from the sender's `time.time_ns()` (one host, one clock).
 
     python benchmarks/transport.py --seconds 10 --out benchmarks/results/transport.json
+
+`--color-sizes 640x360,1280x720` measures colour instead: depth + IR at `--sizes` with and
+without every camera's RGB image (rgb8) at each colour size, "service" and "service+color"
+interleaved in one run, so each colour row has its own baseline.
+
+    python benchmarks/transport.py --sizes 640x360 --color-sizes 640x360,1280x720 --seconds 4 \
+        --out benchmarks/results/transport_color.json
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from common import free_port
 
 from capture_service.client import CaptureClient, ImageMessage
 from capture_service.config import ZenohConfig
-from capture_service.frames import CameraInfo, Frame, Intrinsics
+from capture_service.frames import CameraInfo, ColorFrame, ColorInfo, Frame, Intrinsics
 from capture_service.transport.keys import Keys
 from capture_service.transport.publisher import RigPublisher
 from capture_service.transport.ros2 import Ros2Publisher
@@ -44,7 +51,13 @@ FPS = 30
 
 
 def publish(
-    mode: str, connect: str, width: int, height: int, seconds: float, congestion: str
+    mode: str,
+    connect: str,
+    width: int,
+    height: int,
+    seconds: float,
+    congestion: str,
+    color_size: tuple[int, int] | None = None,
 ) -> None:
     conf = build_config(ZenohConfig(listen=[], connect=[connect]))
     if mode == "bare":  # bare Zenoh as it comes: its own shared-memory transport optimisation
@@ -57,9 +70,27 @@ def publish(
     intr = Intrinsics(width, height, 500.0, 500.0, width / 2, height / 2)
     time.sleep(1.5)  # let the subscription reach us
     n_frames = int(seconds * FPS)
-    if mode in ("service", "service+ros2"):
+    color_info, color = None, {}
+    if mode == "service+color" and color_size is not None:
+        cw, ch = color_size
+        color_info = ColorInfo(cw, ch, FPS, Intrinsics(cw, ch, 460.0, 460.0, cw / 2, ch / 2), np.eye(4))  # fmt: skip
+        color = {c: rng.integers(0, 255, (ch, cw, 3), dtype=np.uint8) for c in CAMERAS}
+    if mode in ("service", "service+ros2", "service+color"):
         infos = [
-            CameraInfo(c, c, width, height, FPS, 0.001, intr, np.eye(4), "none", "-", "mock")
+            CameraInfo(
+                c,
+                c,
+                width,
+                height,
+                FPS,
+                0.001,
+                intr,
+                np.eye(4),
+                "none",
+                "-",
+                "mock",
+                color=color_info,
+            )
             for c in CAMERAS
         ]
         # as the service publishes: frames in its own shared-memory pool
@@ -71,6 +102,8 @@ def publish(
             for c in CAMERAS:
                 t = time.time_ns()
                 frame = Frame(c, c, depth[c], ir[c], 0.001, k, t, t, t, intr)
+                if color:
+                    frame.color = ColorFrame(color[c], k, t, t, 0)
                 pub.publish_frame(frame, k, t)
             if ros2 is not None:  # after the native topics, as the service does
                 for c in CAMERAS:
@@ -118,15 +151,23 @@ def _sleep_until(t: float) -> None:
 # --- subscriber (this process) ----------------------------------------------------------------
 
 
-def run_case(mode: str, width: int, height: int, seconds: float, congestion: str) -> dict:
+def run_case(
+    mode: str,
+    width: int,
+    height: int,
+    seconds: float,
+    congestion: str,
+    color_size: tuple[int, int] | None = None,
+) -> dict:
     port = free_port()
     listen = f"tcp/127.0.0.1:{port}"
     latencies: list[float] = []
+    color_latencies: list[float] = []
     nbytes = 0
     received = 0
     lock = threading.Lock()
     ros_received = [0]
-    if mode in ("service", "service+ros2"):
+    if mode in ("service", "service+ros2", "service+color"):
         client = CaptureClient(listen=[listen], connect=[], prefix="bench")
         stream = client.subscribe("bench/rig/**", buffer=64)
         if mode == "service+ros2":  # a ROS 2 consumer too: the ROS topics are really sent
@@ -143,6 +184,8 @@ def run_case(mode: str, width: int, height: int, seconds: float, congestion: str
                 msg = stream.get(timeout=0.1)
                 if isinstance(msg, ImageMessage):
                     latencies.append(msg.latency_ms)
+                    if msg.meta["stream"] == "color":
+                        color_latencies.append(msg.latency_ms)
                     nbytes += msg.image.nbytes
                     received += 1
 
@@ -180,6 +223,7 @@ def run_case(mode: str, width: int, height: int, seconds: float, congestion: str
             str(seconds),
             "--congestion",
             congestion,
+            *(["--color-size", f"{color_size[0]}x{color_size[1]}"] if color_size else []),
         ],
         stdout=subprocess.PIPE,
         text=True,
@@ -187,7 +231,7 @@ def run_case(mode: str, width: int, height: int, seconds: float, congestion: str
     out, _ = child.communicate(timeout=seconds + 60)
     cpu_s = json.loads(out.strip().splitlines()[-1])["publisher_cpu_s"]
     time.sleep(0.5)
-    if mode in ("service", "service+ros2"):
+    if mode in ("service", "service+ros2", "service+color"):
         if mode == "service+ros2":
             ros_sub.undeclare()
         stop.set()
@@ -198,11 +242,15 @@ def run_case(mode: str, width: int, height: int, seconds: float, congestion: str
         sub.undeclare()
         session.close()
         dropped_by_ring = 0
-    expected = int(seconds * FPS) * len(CAMERAS) * 2
+    streams = 3 if mode == "service+color" else 2
+    expected = int(seconds * FPS) * len(CAMERAS) * streams
     lat = np.array(latencies)
+    clat = np.array(color_latencies)
     return {
         "mode": mode,
         "size": f"{width}x{height}",
+        "color_size": f"{color_size[0]}x{color_size[1]}" if color_size else None,
+        "color_latency_ms_p99": float(np.percentile(clat, 99)) if clat.size else None,
         "congestion": congestion,
         "expected": expected,
         "received": received,
@@ -221,7 +269,9 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--role", default="sub", choices=["sub", "pub"])
-    ap.add_argument("--mode", default="service", choices=["service", "bare", "service+ros2"])
+    ap.add_argument("--mode", default="service", choices=["service", "bare", "service+ros2", "service+color"])  # fmt: skip
+    ap.add_argument("--color-size", help="pub: the RGB images' WxH (service+color)")
+    ap.add_argument("--color-sizes", help="measure colour at these RGB sizes (WxH,...) instead")
     ap.add_argument("--connect", default="")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=360)
@@ -232,7 +282,11 @@ def main() -> None:
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     if args.role == "pub":
-        publish(args.mode, args.connect, args.width, args.height, args.seconds, args.congestion)
+        cs = tuple(int(v) for v in args.color_size.split("x")) if args.color_size else None
+        publish(args.mode, args.connect, args.width, args.height, args.seconds, args.congestion, cs)  # type: ignore[arg-type]
+        return
+    if args.color_sizes:
+        color_main(args)
         return
     rows = []
     for size in args.sizes.split(","):
@@ -272,6 +326,53 @@ def main() -> None:
         "seconds_per_case": args.seconds,
         "repeats": args.repeats,
         "congestion": args.congestion,
+        "summary": summary,
+        "runs": rows,
+    }
+    print(json.dumps(summary, indent=2))
+    if args.out:
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+
+
+def color_main(args: argparse.Namespace) -> None:
+    """Colour's cost: per colour size, the service without and with colour, interleaved."""
+    rows = []
+    w, h = (int(v) for v in args.sizes.split(",")[0].split("x"))
+    for csize in args.color_sizes.split(","):
+        cw, ch = (int(v) for v in csize.split("x"))
+        for _ in range(args.repeats):
+            for mode in ("service", "service+color"):
+                row = run_case(mode, w, h, args.seconds, args.congestion, (cw, ch) if mode == "service+color" else None)  # fmt: skip
+                row["for_color_size"] = csize
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    summary = []
+    for csize in args.color_sizes.split(","):
+
+        def med(mode: str, key: str, csize: str = csize) -> float:
+            vals = [r[key] for r in rows if r["for_color_size"] == csize and r["mode"] == mode]
+            return float(np.median(vals))
+
+        summary.append({
+            "depth_size": f"{w}x{h}", "color_size": csize,
+            "MBps": {"without": med("service", "throughput_MBps"), "with": med("service+color", "throughput_MBps")},
+            "bandwidth_ratio": med("service+color", "throughput_MBps") / med("service", "throughput_MBps"),
+            "publisher_cpu_ms_per_set": {"without": med("service", "publisher_cpu_ms_per_set"), "with": med("service+color", "publisher_cpu_ms_per_set")},
+            "cpu_ratio": med("service+color", "publisher_cpu_ms_per_set") / med("service", "publisher_cpu_ms_per_set"),
+            "p50_ms": {"without": med("service", "latency_ms_p50"), "with": med("service+color", "latency_ms_p50")},
+            "p99_ms": {"without": med("service", "latency_ms_p99"), "with": med("service+color", "latency_ms_p99")},
+            "p99_ratio": med("service+color", "latency_ms_p99") / med("service", "latency_ms_p99"),
+            "color_p99_ms": med("service+color", "color_latency_ms_p99"),
+            "loss": {"without": med("service", "loss"), "with": med("service+color", "loss")},
+        })  # fmt: skip
+    result = {
+        "benchmark": "transport_color",
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()} {__import__('os').cpu_count()} cores",
+        "load_average_at_end": __import__("os").getloadavg(),
+        "python": platform.python_version(),
+        "seconds_per_case": args.seconds,
+        "repeats": args.repeats,
         "summary": summary,
         "runs": rows,
     }

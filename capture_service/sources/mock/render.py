@@ -104,7 +104,7 @@ COLOR_GAIN = 1.9  # the RGB camera's exposure against the IR image's (auto expos
 COLOR_GAMMA = 1 / 2.2  # the RGB camera's output is gamma-encoded; the IR image is linear
 COLOR_NOISE_DN = 1.2  # read noise of the colour images (8-bit units, one sigma)
 RGB_READOUT_S = 0.016  # rolling shutter: first to last row of the RGB camera (a model value)
-RGB_BANDS = 8  # rows are rendered in this many bands, each at its own time
+RGB_BANDS = 4  # rows are rendered in this many bands, each at its own time (4 ms apart)
 
 
 class ColorRenderer:
