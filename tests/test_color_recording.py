@@ -140,3 +140,24 @@ def test_the_dataset_and_export_ddd_carry_the_real_colour(recording: Path, tmp_p
     back = MultiViewDataset(tmp_path / "ddd")
     view = next(v for v in back[index].views if v.camera == "cam1")
     assert np.array_equal(view.ir, cam1.ir)
+
+
+def test_self_supervised_training_takes_the_recorded_colour_for_its_photometric_term(recording: Path, tmp_path: Path):  # fmt: skip
+    torch = pytest.importorskip("torch")
+    from capture_service.training.data import world_batch
+    from capture_service.training.trainer import TrainSettings, train
+
+    dataset = MultiViewDataset(recording)
+    i = next(i for i in range(len(dataset)) if dataset.color(i) is not None)
+    colours = dataset.color(i)
+    assert colours is not None
+    assert np.array_equal(colours[1], dataset._source.load_color(i)["cam1"])  # type: ignore[union-attr]
+    batch = world_batch(dataset[i], None, None, colours)
+    assert batch.images.shape == (2, 3, 360, 640)
+    assert torch.equal(batch.images[0].permute(1, 2, 0), torch.from_numpy(colours[0]).float() / 255)
+    assert world_batch(dataset[i]).images.shape == (2, 1, 360, 640)  # IR without colour
+    settings = TrainSettings(mode="self-supervised", steps=1, threads=1, ndf=4, bf16=False,
+                             validate_every=1, validation_crop=(48, 64), checkpoint_every_s=1e9,
+                             ssl_crop=(64, 96), data=str(recording))  # fmt: skip
+    history = train(tmp_path / "colour.pt", settings)
+    assert history["runs"][-1]["photometric_images"] == "colour registered to depth"

@@ -95,6 +95,7 @@ def test_self_supervised_training_reads_a_recording(tmp_path):
     history = train(tmp_path / "rec.pt", settings)
     run = history["runs"][-1]
     assert run["steps"] == 2 and "recorded sets of" in run["data"]
+    assert run["photometric_images"] == "IR"  # recorded without colour
     assert run["settings"]["data"] == str(tmp_path / "rec")
     # it resumes on the same data
     history = train(tmp_path / "rec.pt", TrainSettings(**{**TINY, "steps": 3}), resume=True)
@@ -123,7 +124,7 @@ class _Returns(torch.nn.Module):
 def _batch(depth, truth):
     mask = (depth > 0).float()
     z = torch.zeros(1, 1, 3, 3)
-    return Batch(depth=depth, mask=mask, truth=truth, ir=torch.zeros_like(depth), K=z[0], T_rig_camera=z)  # fmt: skip
+    return Batch(depth=depth, mask=mask, truth=truth, images=torch.zeros_like(depth), K=z[0], T_rig_camera=z)  # fmt: skip
 
 
 def test_the_supervised_loss_weighs_rims_and_edges_and_keeps_flying_pixels_apart():

@@ -643,3 +643,17 @@ class MultiViewDataset:
     def __iter__(self) -> Iterator[WorldSet]:
         for i in range(len(self)):
             yield self[i]
+
+    def color(self, i: int) -> list[U8] | None:
+        """Set i's colour registered to its depth, `(H, W, 3)` RGB per view in camera order
+        (`RecordingSets.load_color`), or None unless every camera of the set has colour. An
+        export's colour may be the IR written three times, so only recordings give colour."""
+        if not isinstance(self._source, RecordingSets):
+            return None
+        n = len(self._source)
+        if not -n <= i < n:
+            raise IndexError(f"set {i} of a dataset of {n}")
+        colors = self._source.load_color(i % n)
+        if set(colors) != set(self.cameras):
+            return None
+        return [colors[c] for c in self.cameras]

@@ -36,7 +36,9 @@ class Batch:
     depth: torch.Tensor  # (B, 1, H, W), 0 = invalid
     mask: torch.Tensor  # (B, 1, H, W)
     truth: torch.Tensor  # (B, 1, H, W), 0 = unknown
-    ir: torch.Tensor  # (B, 1, H, W) in [0, 1]
+    # (B, C, H, W) in [0, 1], the photometric term's images: IR (C = 1) or colour registered
+    # to depth (C = 3)
+    images: torch.Tensor
     K: torch.Tensor  # (B, 3, 3)
     T_rig_camera: torch.Tensor  # (B, 4, 4)
 
@@ -126,13 +128,19 @@ def world_batch(
     world: WorldSet,
     crop: tuple[int, int] | None = None,
     rng: np.random.Generator | None = None,
+    color: list[npt.NDArray[np.uint8]] | None = None,
 ) -> Batch:
     """Every view of one synchronised set (self-supervised training): whole, or the same
     `crop` (H, W) window of every view, placed at random by `rng`, with the intrinsics moved
     to match. The cameras look at one capture volume, so one window overlaps in all views;
-    full resolution keeps the noise what the sensor makes, which half-size images would not."""
+    full resolution keeps the noise what the sensor makes, which half-size images would not.
+    `color`: per view, `(H, W, 3)` RGB registered to depth, the photometric images in place
+    of the IR."""
     v = world.views
-    depth, truth, ir = [x.depth for x in v], [x.truth for x in v], [x.ir for x in v]
+    depth, truth = [x.depth for x in v], [x.truth for x in v]
+    ir = [x.ir for x in v] if color is None else list(color)
+    if len(ir) != len(v) or any(i.shape[:2] != d.shape for i, d in zip(ir, depth, strict=True)):
+        raise ValueError("one photometric image per view, of its depth's size")
     K = [x.intrinsics.matrix() for x in v]
     if crop is not None:
         h, w = depth[0].shape
@@ -151,16 +159,18 @@ def world_batch(
 def _batch(
     depth: list[npt.NDArray[np.uint16]],
     truth: list[npt.NDArray[np.uint16]],
-    ir: list[npt.NDArray[np.uint8]],
+    images: list[npt.NDArray[np.uint8]],
     K: list[npt.NDArray[np.float64]],
     T: list[npt.NDArray[np.float64]],
 ) -> Batch:
     d = torch.from_numpy(np.stack(depth)[:, None].astype(np.float32) * np.float32(0.001))
+    stacked = np.stack(images)  # (B, H, W) IR or (B, H, W, 3) colour
+    chw = stacked[:, None] if stacked.ndim == 3 else stacked.transpose(0, 3, 1, 2)
     return Batch(
         depth=d,
         mask=(d > 0).float(),
         truth=torch.from_numpy(np.stack(truth)[:, None].astype(np.float32) * np.float32(0.001)),
-        ir=torch.from_numpy(np.stack(ir)[:, None].astype(np.float32) / np.float32(255.0)),
+        images=torch.from_numpy(np.ascontiguousarray(chw).astype(np.float32) / np.float32(255.0)),
         K=torch.from_numpy(np.stack(K).astype(np.float32)),
         T_rig_camera=torch.from_numpy(np.stack(T).astype(np.float32)),
     )

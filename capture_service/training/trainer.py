@@ -213,7 +213,7 @@ def _self_supervised(terms: tuple[str, ...]) -> Callable[[DenoiserNet, Batch], d
 
     def step(model: DenoiserNet, b: Batch) -> dict[str, torch.Tensor]:
         pred = model(b.depth, b.mask).float() * b.mask
-        return dict(loss(pred, b.depth, b.mask, b.ir, b.K, b.T_rig_camera))
+        return dict(loss(pred, b.depth, b.mask, b.images, b.K, b.T_rig_camera))
 
     return step
 
@@ -334,12 +334,19 @@ def train(
         dataset = MultiViewDataset(Path(s.data))
         if len(dataset) == 0:
             raise UserError(f"{s.data}: holds no complete set to train on; record some first")
-        log.info("training on %d recorded sets of %s (cameras %s)", len(dataset), s.data,
-                 ", ".join(dataset.cameras))  # fmt: skip
+        # the paper's photometric term on colour where the recording has it for every camera
+        # (registered to depth), on IR otherwise; a set without colour falls back to its IR
+        use_color = any(dataset.color(i) is not None for i in range(min(len(dataset), 8)))
+        run["photometric_images"] = "colour registered to depth" if use_color else "IR"
+        log.info("training on %d recorded sets of %s (cameras %s), photometric term on %s",
+                 len(dataset), s.data, ", ".join(dataset.cameras),
+                 run["photometric_images"])  # fmt: skip
         loss_fn: Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]] = _self_supervised(s.terms)
 
         def next_batch() -> Batch:
-            return world_batch(dataset[int(rng.integers(len(dataset)))], s.ssl_crop, rng)
+            i = int(rng.integers(len(dataset)))
+            color = dataset.color(i) if use_color else None
+            return world_batch(dataset[i], s.ssl_crop, rng, color)
     elif s.mode == "supervised":
         # a new world every fourth step (four crops a step): rendering one costs a step's time
         crops = pool = WorldPool(rng, refresh_every=16, state=saved_pool)
@@ -354,6 +361,7 @@ def train(
             rng, width=s.ssl_width, height=s.ssl_height, refresh_every=2, state=saved_pool
         )
         loss_fn = _self_supervised(s.terms)
+        run["photometric_images"] = "IR"
 
         def next_batch() -> Batch:
             return world_batch(worlds.draw(), s.ssl_crop, rng)
