@@ -2,7 +2,7 @@
 named against raw depth and the baselines, each tuned per noise setting until its optimum is
 inside its grid or at its library's limit; 95 % bootstrap intervals over worlds.
 
-    python benchmarks/quality_regions.py models/d415_chain.onnx models/d415_filtered.onnx \
+    python benchmarks/quality_regions.py models/d415_guarded.onnx models/d415_chain.onnx \
         --out benchmarks/results/quality_regions
 
 writes `quality_regions.json` and `quality_regions.md`. About 15 minutes on 2 cores with the

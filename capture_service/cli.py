@@ -318,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
         "self-supervision (truth only for the validation curve)",
     )  # fmt: skip
     train.add_argument(
-        "--form", choices=["direct", "residual", "filtered", "chain", "guarded"], default="chain",
+        "--form", choices=["direct", "residual", "filtered", "chain", "guarded"], default="guarded",
         help="the network's output form (see docs/model-format.md)",
     )  # fmt: skip
     train.add_argument("--steps", type=int, default=20000, help="the run's total steps")

@@ -263,8 +263,8 @@ class DenoiserConfig(_Model):
     model: Path | None = Field(
         None,
         description="The .onnx model (its .json model card beside it); none: the shipped "
-        "d415_chain.onnx (models/ of the source tree, carried in the wheel); d415_filtered.onnx "
-        "is the earlier model, still there to name.",
+        "d415_guarded.onnx (models/ of the source tree, carried in the wheel); d415_chain.onnx "
+        "and d415_filtered.onnx are the earlier models, still there to name.",
     )
     engine: Literal["onnxruntime", "openvino"] = Field(
         "openvino",

@@ -51,7 +51,7 @@ def test_train_export_evaluate_round_trip(tmp_path, capsys):
     assert main(["export", str(ckpt), "-o", str(onnx_path)]) == 0
     card = json.loads(onnx_path.with_suffix(".json").read_text())
     run = card["training"]["runs"][-1]
-    assert run["steps"] == 3 and run["mode"] == "supervised" and card["form"] == "chain"
+    assert run["steps"] == 3 and run["mode"] == "supervised" and card["form"] == "guarded"
     capsys.readouterr()
     args = ["evaluate", str(onnx_path), "--worlds", "1", "--cameras", "1", "--filters", ""]
     assert main([*args, "--out", str(tmp_path), "--update-card"]) == 0

@@ -2,10 +2,10 @@
 they must leave the depth closer to the truth than raw, under the mock D415's held-out
 settings and under the simulator written apart from it; and holes stay holes.
 
-The edge band is not asserted: there the model is still worse than raw under rough and
-coarse noise (benchmarks/results/quality_regions.md), the open part of the quality work.
-(The earlier d415_filtered fails the hole-rim check under d415_rough.) Small (a few
-views), so it runs in seconds: the full figures are benchmarks/quality_regions.py.
+The edge band is not asserted: there the model is still worse than raw under rough noise
+and on the second simulator (benchmarks/results/quality_regions.md), the open part of the
+quality work. (The earlier d415_filtered fails the hole-rim check under d415_rough.) Small
+(a few views), so it runs in seconds: the full figures are benchmarks/quality_regions.py.
 """
 
 from __future__ import annotations

@@ -30,7 +30,7 @@ def test_a_run_writes_its_checkpoint_curve_and_history(tmp_path, caplog):
     with caplog.at_level(logging.INFO, logger="capture_service.training.trainer"):
         history = train(out, TrainSettings(**TINY))
     run = history["runs"][-1]
-    assert run["steps"] == 6 and run["mode"] == "supervised" and run["form"] == "chain"
+    assert run["steps"] == 6 and run["mode"] == "supervised" and run["form"] == "guarded"
     assert run["command"].startswith("capture-service") and run["wall_time_s"] > 0
     assert "procedural worlds" in run["data"]
     curve = json.loads((tmp_path / "run.curve.json").read_text())
@@ -153,7 +153,7 @@ def test_a_run_can_start_from_a_network_of_another_form_with_the_same_weights(tm
     """`guarded` is `chain` with a fixed rule on its output: a chain run's weights start a
     guarded run as they are; a form whose weights do not fit is refused in one line."""
     chain = tmp_path / "chain.pt"
-    train(chain, TrainSettings(**TINY | {"steps": 2}))
+    train(chain, TrainSettings(**TINY | {"steps": 2, "form": "chain"}))
     guarded = tmp_path / "guarded.pt"
     history = train(
         guarded, TrainSettings(**TINY | {"steps": 0, "form": "guarded", "init": str(chain)})

@@ -15,4 +15,4 @@ def _models_dir() -> Path:
 MODELS_DIR = _models_dir()
 # the model that ships with the project: what the service denoises with when a config names
 # none (see its model card beside it)
-SHIPPED_MODEL = MODELS_DIR / "d415_chain.onnx"
+SHIPPED_MODEL = MODELS_DIR / "d415_guarded.onnx"

@@ -51,7 +51,7 @@ FLYING_M = 0.1  # an input pixel this far off the truth flies
 @dataclass
 class TrainSettings:
     mode: str = "supervised"
-    form: str = "chain"
+    form: str = "guarded"
     steps: int = 20_000  # the run's total, across resumes
     batch: int = 4
     crop: int = 160  # supervised: square crops of 640x360 views
