@@ -93,3 +93,52 @@ def test_the_service_publishes_ros2_images_of_its_native_frames(service_process)
         published = status["cameras"][cam]["published"] - first["cameras"][cam]["published"]
         got = ros_last.get(cam, 0) - ros_first.get(cam, 0)
         assert published > 0 and got >= 0.9 * published - 2, (cam, got, published)
+
+
+def test_run_color_publishes_ros2_color_images_of_the_native_colour_frames(service_process):
+    """`run --ros2 --color rgb`: every camera's color/image_raw decodes as rgb8 with the
+    colour optical frame, and carries pixels of the service's own colour frames."""
+    import hashlib
+
+    ts = rosbags.get_typestore(rosbags.Stores.ROS2_JAZZY)
+    ep = endpoint(free_port())
+    service = service_process("run", "--ros2", "--no-denoise", "--color", "rgb", "--duration", "40", "--listen", ep)  # fmt: skip
+    assert wait_until(lambda: "publishing under" in service.output, 60), service.output[-2000:]
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    ros_hashes: dict[str, set[str]] = {}
+    lock = threading.Lock()
+
+    def on_ros(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if "/color/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_" in key:
+            msg = ts.deserialize_cdr(sample.payload.to_bytes(), "sensor_msgs/msg/Image")
+            camera = key.split("/")[2]
+            assert msg.encoding == "rgb8" and msg.step == 3 * msg.width
+            assert msg.header.frame_id == f"mock_{camera}_color_optical_frame"
+            with lock:
+                ros_hashes.setdefault(camera, set()).add(hashlib.sha1(bytes(msg.data)).hexdigest())
+
+    ros = zenoh.open(conf)
+    try:
+        sub = ros.declare_subscriber("0/**", on_ros)
+        native: dict[str, set[str]] = {}
+        with CaptureClient(connect=[ep]) as client:
+            colour = client.subscribe("capture/mock/*/color", buffer=256)
+            for _ in range(600):
+                msg = colour.get(timeout=0.2)
+                if isinstance(msg, ImageMessage):
+                    assert msg.image.ndim == 3 and msg.image.shape[2] == 3
+                    digest = hashlib.sha1(np.ascontiguousarray(msg.image).tobytes()).hexdigest()
+                    native.setdefault(msg.meta["camera"], set()).add(digest)
+                if len(native) == 4 and min(len(v) for v in native.values()) >= 10:
+                    break
+            assert wait_until(lambda: len(ros_hashes) == 4, 20), list(ros_hashes)
+        sub.undeclare()
+    finally:
+        ros.close()
+    with lock:
+        for camera in ("cam0", "cam1", "cam2", "cam3"):
+            assert len(native.get(camera, ())) >= 10, {c: len(v) for c, v in native.items()}
+            assert native[camera] & ros_hashes[camera], camera  # the same pixels, both ways
