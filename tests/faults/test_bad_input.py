@@ -61,11 +61,12 @@ def test_bad_files_are_refused_in_one_line_each(tmp_path: Path):
     bent.write_text(BUILTIN_RIG.read_text().replace("0.974391160661, -0.071865016751", "0.99, -0.07", 1))  # fmt: skip
     calib = tmp_path / "calib.yaml"
     calib.write_text(f"calibration: {bent}\n")
+    pose_line = bent.read_text().splitlines().index("    T_rig_camera:") + 1  # cam0's
     for args, expected in (
         (["run", "--denoise", str(corrupt)], f"{corrupt}"),
         (["run", "--denoise", str(wrong)], f"{wrong}"),
         (["run", "--config", str(wrong_types)], f"{wrong_types}:2: sync.tolerance_ms"),
-        (["run", "--config", str(calib)], f"{bent}:14: camera cam0: T_rig_camera's rotation is not orthonormal"),
+        (["run", "--config", str(calib)], f"{bent}:{pose_line}: camera cam0: T_rig_camera's rotation is not orthonormal"),
     ):  # fmt: skip
         out = _run(*args)
         errors = [ln for ln in out.stderr.splitlines() if "error:" in ln]
