@@ -190,8 +190,9 @@ class CaptureService:
 
             argv = worker_command(dcfg, worker_endpoint, self.keys.prefix, self.keys.rig)
             self.denoise_supervisor = WorkerSupervisor(argv)
-            if self.viewer is not None:
-                # the in-thread stage hands the viewer its frames; the worker's come over Zenoh
+            if self.viewer is not None or self.ros2 is not None:
+                # the in-thread stage hands the viewer and ROS 2 its frames; the worker's come
+                # over Zenoh
                 self._worker_output = self.session.declare_subscriber(
                     self.keys.depth("*", "denoised"), self._on_worker_denoised
                 )
@@ -651,17 +652,17 @@ class CaptureService:
         if pub is not None and stage is not None:
             pub.publish_denoised(frame, depth, set_id, t_sync_ns, stage.denoiser.model_id, t_ms)
         if self.ros2 is not None:
-            self._to_ros2(self.ros2.publish_denoised, frame, depth, t_sync_ns)
+            self._to_ros2(self.ros2.publish_denoised, frame.camera, depth, t_sync_ns)
         viewer = self.viewer
         if viewer is not None:
             viewer.submit_denoised(frame, depth, set_id, t_sync_ns, t_ms)
 
     def _on_worker_denoised(self, sample: Any) -> None:
-        """A denoised frame of the supervised worker (Zenoh's thread): to the viewer, as the
-        in-thread stage hands over its own (`_publish_denoised`). What does not decode is
-        skipped and counted."""
-        viewer = self.viewer  # read once: close() may clear it from another thread
-        if viewer is None:
+        """A denoised frame of the supervised worker (Zenoh's thread): to ROS 2 and the viewer,
+        as the in-thread stage hands over its own (`_publish_denoised`). What does not decode
+        is skipped and counted."""
+        viewer, ros2 = self.viewer, self.ros2  # read once: close() may clear them meanwhile
+        if viewer is None and ros2 is None:
             return
         key = str(sample.key_expr)
         try:
@@ -678,6 +679,10 @@ class CaptureService:
             t_ms = meta.get("t_denoise_ms")
         except (WireFormatError, KeyError, TypeError, ValueError) as exc:
             self._worker_rejections.add(key, exc)
+            return
+        if ros2 is not None:
+            self._to_ros2(ros2.publish_denoised, camera, depth, t_sync_ns)
+        if viewer is None:
             return
         from capture_service.viewer.rerun_log import CameraFrame
 

@@ -385,7 +385,7 @@ def test_topics_reach_a_plain_zenoh_subscriber_as_rmw_zenoh_sends_them(sessions)
                 frame = make_frame(info, n, rng)
                 denoised = np.where(frame.depth > 0, frame.depth // 2 + 1, 0).astype(np.uint16)
                 pub.publish_frame(frame, t_sync)
-                pub.publish_denoised(frame, denoised, t_sync)
+                pub.publish_denoised(frame.camera, denoised, t_sync)
                 sent.setdefault(info.name, []).append((frame, denoised, t_sync))
         t_after = time.time_ns()
         kinds = (
@@ -591,7 +591,7 @@ def test_topic_selection_names_and_refusals(sessions):
         assert pub.depth_frame("cam-0") == "lab_1_cam_0_depth_optical_frame"
         # nothing declared for the denoised stream: publishing it is a no-op
         frame = make_frame(info, 1, np.random.default_rng(3))
-        pub.publish_denoised(frame, frame.depth, 1)
+        pub.publish_denoised(frame.camera, frame.depth, 1)
         with pytest.raises(KeyError, match="cam9"):
             pub.publish_frame(replace(frame, camera="cam9"), 1)
     finally:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -142,3 +143,45 @@ def test_run_color_publishes_ros2_color_images_of_the_native_colour_frames(servi
         for camera in ("cam0", "cam1", "cam2", "cam3"):
             assert len(native.get(camera, ())) >= 10, {c: len(v) for c, v in native.items()}
             assert native[camera] & ros_hashes[camera], camera  # the same pixels, both ways
+
+
+def test_ros2_gets_the_denoised_depth_of_a_denoiser_in_its_own_process(service_process, tmp_path):
+    """denoiser.isolation process: the supervised worker's denoised frames reach the ROS 2
+    depth/denoised topics too, equal to the service's own denoised frames."""
+    import hashlib
+
+    ts = rosbags.get_typestore(rosbags.Stores.ROS2_JAZZY)
+    config = tmp_path / "isolated.yaml"
+    config.write_text("denoiser: {isolation: process}\nros2: {enabled: true}\n")
+    ep = endpoint(free_port())
+    service = service_process("run", "--config", str(config), "--duration", "120", "--listen", ep)  # fmt: skip
+    assert wait_until(lambda: "publishing under" in service.output, 60), service.output[-2000:]
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    ros_hashes: set[str] = set()
+    lock = threading.Lock()
+
+    def on_ros(sample: zenoh.Sample) -> None:
+        if "/depth/denoised/sensor_msgs::msg::dds_::Image_/RIHS01_" in str(sample.key_expr):
+            msg = ts.deserialize_cdr(sample.payload.to_bytes(), "sensor_msgs/msg/Image")
+            assert msg.encoding == "16UC1"
+            with lock:
+                ros_hashes.add(hashlib.sha1(bytes(msg.data)).hexdigest())
+
+    ros = zenoh.open(conf)
+    try:
+        sub = ros.declare_subscriber("0/**", on_ros)
+        native: set[str] = set()
+        with CaptureClient(connect=[ep]) as client:
+            denoised = client.subscribe("capture/mock/*/depth/denoised", buffer=64)
+            deadline = time.monotonic() + 100  # the worker starts and loads its model first
+            while time.monotonic() < deadline and not (len(native) >= 4 and native & ros_hashes):
+                msg = denoised.get(timeout=0.2)
+                if isinstance(msg, ImageMessage):
+                    native.add(hashlib.sha1(np.ascontiguousarray(msg.image).tobytes()).hexdigest())
+        sub.undeclare()
+    finally:
+        ros.close()
+    with lock:
+        assert len(native) >= 4 and native & ros_hashes, (len(native), len(ros_hashes))

@@ -569,15 +569,15 @@ class Ros2Publisher:
             self._put(cam, TOPIC_COLOR_INFO, lambda: self._camera_info(color_id, intrinsics, stamp))  # fmt: skip
 
     def publish_denoised(
-        self, frame: Frame, depth_u16: npt.NDArray[np.uint16], t_sync_ns: int
+        self, camera: str, depth_u16: npt.NDArray[np.uint16], t_sync_ns: int
     ) -> None:
-        """The denoised copy of a raw frame, stamped like the raw one."""
-        self._known(frame.camera)
+        """The denoised copy of `camera`'s raw frame of `t_sync_ns`, stamped like the raw one."""
+        self._known(camera)
         check_z16(depth_u16)
         self._put(
-            frame.camera,
+            camera,
             TOPIC_DENOISED,
-            lambda: image_cdr(t_sync_ns, self.depth_frame(frame.camera), depth_u16, "16UC1"),
+            lambda: image_cdr(t_sync_ns, self.depth_frame(camera), depth_u16, "16UC1"),
         )
 
     def publish_info(self, info: CameraInfo, t_sync_ns: int) -> None:
