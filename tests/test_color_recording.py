@@ -148,11 +148,11 @@ def test_self_supervised_training_takes_the_recorded_colour_for_its_photometric_
     from capture_service.training.trainer import TrainSettings, train
 
     dataset = MultiViewDataset(recording)
-    i = next(i for i in range(len(dataset)) if dataset.color(i) is not None)
-    colours = dataset.color(i)
-    assert colours is not None
+    i = next(i for i in range(len(dataset)) if dataset.with_color(i)[1] is not None)
+    world, colours = dataset.with_color(i)
+    assert colours is not None and [v.camera for v in world.views] == dataset.cameras
     assert np.array_equal(colours[1], dataset._source.load_color(i)["cam1"])  # type: ignore[union-attr]
-    batch = world_batch(dataset[i], None, None, colours)
+    batch = world_batch(world, None, None, colours)
     assert batch.images.shape == (2, 3, 360, 640)
     assert torch.equal(batch.images[0].permute(1, 2, 0), torch.from_numpy(colours[0]).float() / 255)
     assert world_batch(dataset[i]).images.shape == (2, 1, 360, 640)  # IR without colour

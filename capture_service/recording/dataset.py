@@ -307,8 +307,23 @@ class RecordingSets:
         return len(self.entries)
 
     def load(self, i: int) -> WorldSet:
-        position, s = self.entries[i]
+        return self._world(i, self.entries[i][1].load())
+
+    def load_color(self, i: int) -> dict[str, U8]:
+        """Set i's colour registered to its depth, per camera that has one: the left imager's
+        colour where it recorded in that mode (pixel-aligned by construction), else the RGB
+        camera's image registered with the camera's extrinsics, as `export-ddd` writes it."""
+        s = self.entries[i][1]
+        return self._colors(s, s.load())
+
+    def load_with_color(self, i: int) -> tuple[WorldSet, dict[str, U8]]:
+        """`load` and `load_color` of set i from one read of its images."""
+        s = self.entries[i][1]
         images = s.load()
+        return self._world(i, images), self._colors(s, images)
+
+    def _world(self, i: int, images: Mapping[str, Any]) -> WorldSet:
+        position, s = self.entries[i]
         views = []
         for camera in self.cameras:
             depth, ir, truth = images[camera]
@@ -333,12 +348,8 @@ class RecordingSets:
             )
         return WorldSet(family=FAMILY, noise=NOISE, seed=position, views=views)
 
-    def load_color(self, i: int) -> dict[str, U8]:
-        """Set i's colour registered to its depth, per camera that has one: the left imager's
-        colour where it recorded in that mode (pixel-aligned by construction), else the RGB
-        camera's image registered with the camera's extrinsics, as `export-ddd` writes it."""
-        _, s = self.entries[i]
-        images, colors = s.load(), s.load_color()
+    def _colors(self, s: RecordedSet, images: Mapping[str, Any]) -> dict[str, U8]:
+        colors = s.load_color()
         out: dict[str, U8] = {}
         for camera in self.cameras:
             depth, ir, _ = images[camera]
@@ -644,16 +655,17 @@ class MultiViewDataset:
         for i in range(len(self)):
             yield self[i]
 
-    def color(self, i: int) -> list[U8] | None:
-        """Set i's colour registered to its depth, `(H, W, 3)` RGB per view in camera order
-        (`RecordingSets.load_color`), or None unless every camera of the set has colour. An
-        export's colour may be the IR written three times, so only recordings give colour."""
+    def with_color(self, i: int) -> tuple[WorldSet, list[U8] | None]:
+        """Set i (as `self[i]`) and its colour registered to its depth, `(H, W, 3)` RGB per
+        view in camera order (`RecordingSets.load_color`), from one read of its images; None
+        unless every camera of the set has colour. An export's colour may be the IR written
+        three times, so only recordings give colour."""
         if not isinstance(self._source, RecordingSets):
-            return None
+            return self[i], None
         n = len(self._source)
         if not -n <= i < n:
             raise IndexError(f"set {i} of a dataset of {n}")
-        colors = self._source.load_color(i % n)
+        world, colors = self._source.load_with_color(i % n)
         if set(colors) != set(self.cameras):
-            return None
-        return [colors[c] for c in self.cameras]
+            return world, None
+        return world, [colors[c] for c in self.cameras]

@@ -340,12 +340,11 @@ def _write_sets(
     def write(k: int) -> tuple[str, int]:
         position, s = source.entries[k]
         set_id = f"{position:08d}"
-        ws = source.load(k)
         coloured = any(
             cam.get("color") is not None or cam.get("ir_format") == "rgb8"
             for cam in s.cameras.values()
         )
-        colors = source.load_color(k) if coloured else {}
+        ws, colors = source.load_with_color(k) if coloured else (source.load(k), {})
         for view in ws.views:
             if view.depth.shape != shapes[view.camera]:
                 h, w = shapes[view.camera]

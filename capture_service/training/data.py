@@ -138,8 +138,10 @@ def world_batch(
     of the IR."""
     v = world.views
     depth, truth = [x.depth for x in v], [x.truth for x in v]
-    ir = [x.ir for x in v] if color is None else list(color)
-    if len(ir) != len(v) or any(i.shape[:2] != d.shape for i, d in zip(ir, depth, strict=True)):
+    images = [x.ir for x in v] if color is None else list(color)
+    if len(images) != len(v) or any(
+        i.shape[:2] != d.shape for i, d in zip(images, depth, strict=True)
+    ):
         raise ValueError("one photometric image per view, of its depth's size")
     K = [x.intrinsics.matrix() for x in v]
     if crop is not None:
@@ -149,11 +151,11 @@ def world_batch(
         y, x = int(r.integers(0, h - ch + 1)), int(r.integers(0, w - cw + 1))
         depth = [d[y : y + ch, x : x + cw] for d in depth]
         truth = [t[y : y + ch, x : x + cw] for t in truth]
-        ir = [i[y : y + ch, x : x + cw] for i in ir]
+        images = [i[y : y + ch, x : x + cw] for i in images]
         for k in K:
             k[0, 2] -= x
             k[1, 2] -= y
-    return _batch(depth, truth, ir, K, [x.T_rig_camera for x in v])
+    return _batch(depth, truth, images, K, [x.T_rig_camera for x in v])
 
 
 def _batch(

@@ -336,7 +336,7 @@ def train(
             raise UserError(f"{s.data}: holds no complete set to train on; record some first")
         # the paper's photometric term on colour where the recording has it for every camera
         # (registered to depth), on IR otherwise; a set without colour falls back to its IR
-        use_color = any(dataset.color(i) is not None for i in range(min(len(dataset), 8)))
+        use_color = any(dataset.with_color(i)[1] is not None for i in range(min(len(dataset), 8)))
         run["photometric_images"] = "colour registered to depth" if use_color else "IR"
         log.info("training on %d recorded sets of %s (cameras %s), photometric term on %s",
                  len(dataset), s.data, ", ".join(dataset.cameras),
@@ -345,8 +345,8 @@ def train(
 
         def next_batch() -> Batch:
             i = int(rng.integers(len(dataset)))
-            color = dataset.color(i) if use_color else None
-            return world_batch(dataset[i], s.ssl_crop, rng, color)
+            world, color = dataset.with_color(i) if use_color else (dataset[i], None)
+            return world_batch(world, s.ssl_crop, rng, color)
     elif s.mode == "supervised":
         # a new world every fourth step (four crops a step): rendering one costs a step's time
         crops = pool = WorldPool(rng, refresh_every=16, state=saved_pool)
