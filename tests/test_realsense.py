@@ -96,10 +96,10 @@ def test_sdk_loads_with_the_bundled_libusb_in_a_fresh_script():
     assert load_sdk().__version__.startswith("2.")
 
 
-def test_injected_frames_arrive_intact_in_framesets(fakes):
-    config = rig_config()
-    directory = FakeDirectory(fakes)
-    sources = create_sources(config, directory)
+def run_readers(config, fakes, sets: int = 40, timeout_s: float = 20) -> tuple[list, list[FrameSet]]:  # fmt: skip
+    """The fake devices' sources read and assembled until `sets` complete sets came: the
+    sources and the complete sets."""
+    sources = create_sources(config, FakeDirectory(fakes))
     collect = Collect()
     assembler = SyncAssembler(
         [c.name for c in config.cameras], config.tolerance_ns(), config.deadline_ns(), collect
@@ -110,14 +110,19 @@ def test_injected_frames_arrive_intact_in_framesets(fakes):
         r.start()
     rig.start()
     try:
-        assert wait_until(lambda: len(collect.complete()) >= 60, 15), collect.sets[-3:]
+        assert wait_until(lambda: len(collect.complete()) >= sets, timeout_s), collect.sets[-3:]
     finally:
         rig.close()
         stop_all(readers)
+    return sources, collect.complete()
+
+
+def test_injected_frames_arrive_intact_in_framesets(fakes):
+    _, complete = run_readers(rig_config(), fakes, sets=60, timeout_s=15)
     # the sync option was set before streaming began: master 1, slaves 2; high accuracy preset
     assert [f.sync_mode_at_first_frame for f in fakes] == [1, 2, 2, 2]
     assert all(f.preset_at_first_frame == 3 for f in fakes)
-    for index, s in enumerate(collect.complete()):
+    for index, s in enumerate(complete):
         numbers = {f.frame_number for f in s.frames.values()}
         assert len(numbers) == 1, "the captures of one trigger share a set"
         for i, fake in enumerate(fakes):

@@ -11,32 +11,11 @@ import numpy as np
 import pytest
 from conftest import endpoint, free_port, wait_until
 from realsense_fakes import T_COLOR_DEPTH, FakeD415, FakeDirectory, FakeRig, color_pattern
-from test_realsense import SERIALS, Collect, rig_config, stop_all
+from test_realsense import SERIALS, rig_config, run_readers
 
 from capture_service.color import DepthToColor
 from capture_service.errors import DeviceError
-from capture_service.frames import FrameSet
-from capture_service.sources import CameraReader, create_sources
-from capture_service.sync import SyncAssembler
-
-
-def run_readers(config, fakes, sets: int = 40) -> tuple[list, list[FrameSet]]:
-    sources = create_sources(config, FakeDirectory(fakes))
-    collect = Collect()
-    assembler = SyncAssembler(
-        [c.name for c in config.cameras], config.tolerance_ns(), config.deadline_ns(), collect
-    )
-    readers = [CameraReader(s, assembler.push) for s in sources]
-    rig = FakeRig(fakes)
-    for r in readers:
-        r.start()
-    rig.start()
-    try:
-        assert wait_until(lambda: len(collect.complete()) >= sets, 20), collect.sets[-3:]
-    finally:
-        rig.close()
-        stop_all(readers)
-    return sources, collect.complete()
+from capture_service.sources import create_sources
 
 
 @pytest.fixture
