@@ -102,3 +102,16 @@ def wait_until(predicate: object, timeout: float, interval: float = 0.05) -> boo
             return True
         time.sleep(interval)
     return False
+
+
+def images_by_set(client: object, key: str, seconds: float = 4.0) -> dict[int, object]:
+    """What a `CaptureClient` subscribed to `key` receives for `seconds`: each image by the
+    set it belongs to (the last one of a set where the key matches several cameras)."""
+    stream = client.subscribe(key, buffer=256)  # type: ignore[attr-defined]
+    received: dict[int, object] = {}
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        msg = stream.get(timeout=0.2)
+        if msg is not None:
+            received[int(msg.meta["set"])] = msg.image.copy()
+    return received

@@ -4,11 +4,9 @@ back from a real .rrd file with Rerun's own reader."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
-from conftest import endpoint, free_port
+from conftest import endpoint, free_port, images_by_set
 from test_viewer import read_rrd
 
 from capture_service.client import CaptureClient
@@ -39,16 +37,10 @@ def test_rerun_shows_the_colour_and_colours_the_clouds(tmp_path):
     path = tmp_path / "run.rrd"
     port = free_port()
     service = CaptureService(parse_config(CONFIG), listen=[endpoint(port)], rerun=parse_spec(f"save={path}"))  # fmt: skip
-    received: dict[int, np.ndarray] = {}
     service.start()
     try:
         with CaptureClient(connect=[endpoint(port)]) as client:
-            stream = client.subscribe("capture/mock/cam0/color", buffer=256)
-            deadline = time.monotonic() + 4.0
-            while time.monotonic() < deadline:
-                msg = stream.get(timeout=0.2)
-                if msg is not None:
-                    received[int(msg.meta["set"])] = msg.image.copy()
+            received = images_by_set(client, "capture/mock/cam0/color")
     finally:
         service.close()
     assert service.viewer_status is not None and service.viewer_status["errors"] == 0

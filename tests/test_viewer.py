@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import endpoint, free_port
+from conftest import endpoint, free_port, images_by_set
 from test_cli import run_cli
 
 from capture_service.client import CaptureClient
@@ -353,16 +353,10 @@ def test_run_with_rerun_save_reads_back(tmp_path):
     config = default_mock_config()
     config.viewer.every_nth = 3
     service = CaptureService(config, listen=[endpoint(port)], rerun=parse_spec(f"save={path}"))
-    received: dict[int, np.ndarray] = {}
     service.start()
     try:
         with CaptureClient(connect=[endpoint(port)]) as client:
-            stream = client.subscribe("capture/mock/cam1/depth/raw", buffer=256)
-            deadline = time.monotonic() + 4.0
-            while time.monotonic() < deadline:
-                msg = stream.get(timeout=0.2)
-                if msg is not None:
-                    received[int(msg.meta["set"])] = msg.image.copy()
+            received = images_by_set(client, "capture/mock/cam1/depth/raw")
     finally:
         service.close()
     status = service.viewer_status
