@@ -211,6 +211,27 @@ def test_drop_probability_drops_that_share_of_frames():
     assert 0.13 < dropped < 0.27
 
 
+def test_a_host_that_stops_reading_loses_the_frames_it_missed_alike_on_every_camera():
+    rig = MockRig(default_mock_config())
+    for cam in rig.cameras:
+        cam.connect()
+    try:
+        for cam in rig.cameras:
+            cam.read(1.0)
+        time.sleep(4.0)  # the host takes no frames; the cameras go on capturing
+        read = [[cam.read(1.0) for cam in rig.cameras] for _ in range(16)]
+        ages = [time.time_ns() - f.t_host_ns for f in read[-1]]
+    finally:
+        for cam in rig.cameras:
+            cam.close()
+    numbers = [[f.frame_number for f in frames] for frames in read]
+    assert all(len(set(n)) == 1 for n in numbers), numbers  # every camera lost the same triggers
+    steps = np.diff([n[0] for n in numbers])
+    assert steps.max() > 45, numbers  # about 3 s of triggers skipped at once ...
+    assert max(ages) < 1.5e9, ages  # ... so what arrives is recent again, not 4 s old
+    assert (steps == 1).sum() >= 10  # and the frames after the skip come one by one
+
+
 def test_unplugged_camera_times_out_then_refuses_to_connect_then_returns():
     rig = rig_with(mock={"disconnect_at_s": 0.2, "disconnect_for_s": 1.5})
     cam = rig.cameras[0]

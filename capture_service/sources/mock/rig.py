@@ -52,6 +52,14 @@ TRIGGER_JITTER_NS = 15_000  # a slave's response to the sync pulse (one sigma)
 DEPTH_SCALE = 0.001
 RENDER_WORKERS = 2
 RENDER_BATCH = 6  # frames rendered ahead per camera, in one go
+# A real camera captures on its own clock whether or not the host keeps up, and frames the host
+# has not taken in time are lost. The simulator does the same when it renders behind real time
+# (a machine overloaded for good, or a host that stops reading): it skips the triggers older
+# than this, so the service sees lost frames (frame numbers jump) and a bounded latency, not a
+# backlog that grows for as long as the overload lasts. The bound is longer than a real
+# camera's queue because the simulator's rendering takes the host's own cores, which a real
+# camera's would not: a stall of a second or so is absorbed, as the camera would have.
+HOST_BACKLOG_NS = 2_000_000_000
 
 
 @dataclass(frozen=True)
@@ -95,6 +103,7 @@ class MockRig:
         self._render_threads: list[threading.Thread] = []
         self._render_stop = False
         self._users = 0
+        self.skip_floor = 0  # no camera renders a trigger before this one (see HOST_BACKLOG_NS)
         self.start_ns = time.monotonic_ns() + START_LEAD_NS  # trigger 0 (reset once prepared)
         cams = config.cameras
         self.synchronised = any(c.sync_role == "master" for c in cams)
@@ -395,24 +404,43 @@ class MockCamera(CameraSource):
         return self.trigger_time_ns(self._render_j)
 
     def render_next(self) -> None:
-        j = self._render_j
+        first = self._render_j
+        j = self._deliverable_from(first)
         shot = self.capture(j)
         with self._frame_ready:
-            if j == self._render_j:  # unless a reconnect moved on meanwhile
+            if first == self._render_j:  # unless a reconnect moved on meanwhile
                 self._rendered[j] = shot
                 self._render_j = j + 1
                 self._frame_ready.notify_all()
 
-    def _take(self, j: int, deadline_ns: int) -> MockFrame | None:
+    def _deliverable_from(self, j: int) -> int:
+        """The first trigger from j on that is still within the host's backlog. The triggers
+        one camera skips, every camera skips (the rig's skip floor): on a rig that falls
+        behind as a whole, sets lose whole members rather than all becoming partial."""
+        j = max(j, self.rig.skip_floor)
+        now = time.monotonic_ns()
+        if self.trigger_time_ns(j) >= now - HOST_BACKLOG_NS:
+            return j
+        # land half a backlog behind: the other cameras, a moment later, take the same trigger
+        target = now - HOST_BACKLOG_NS // 2
+        while self.trigger_time_ns(j) < target:
+            j += max(1, int((target - self.trigger_time_ns(j)) / self.rig.period_ns))
+        self.rig.skip_floor = max(self.rig.skip_floor, j)
+        return j
+
+    def _take(self, j: int, deadline_ns: int) -> tuple[int, MockFrame] | None:
+        """The first rendered frame from trigger j on (later ones where the renderer had to
+        skip), with its trigger."""
         with self._frame_ready:
-            while j not in self._rendered:
+            while not (ready := [k for k in self._rendered if k >= j]):
                 left = (deadline_ns - time.monotonic_ns()) / 1e9
                 if left <= 0 or self._interrupt.is_set():
                     return None
                 self._frame_ready.wait(min(left, 0.05))
-            for old in [k for k in self._rendered if k < j]:
+            first = min(ready)
+            for old in [k for k in self._rendered if k < first]:
                 del self._rendered[old]
-            return self._rendered.pop(j)
+            return first, self._rendered.pop(first)
 
     # --- CameraSource ------------------------------------------------------------------------
 
@@ -461,9 +489,10 @@ class MockCamera(CameraSource):
             if t_nominal + READOUT_NS > deadline:
                 self._sleep_until(deadline)
                 raise DeviceLost(f"no frame for {timeout_s:.1f} s")
-            shot = self._take(j, deadline)
-            if shot is None:
+            taken = self._take(j, deadline)
+            if taken is None:
                 raise DeviceLost("interrupted" if self._interrupt.is_set() else "renderer stalled")
+            j, shot = taken
             self._next_j = j + 1
             self.rig.wake_renderer()
             if shot.dropped:
