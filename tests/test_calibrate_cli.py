@@ -70,9 +70,11 @@ def test_calibrate_live_and_from_a_recording_recovers_the_mock_poses(service_pro
 
     live = tmp_path / "live.yaml"
     result = _cli("calibrate", "--board", SPEC, "--out", str(live), "--calibration", str(start),
-                  "--sets", "16", "--interval", "0.5", "--connect", ep)  # fmt: skip
+                  "--sets", "12", "--interval", "1.0", "--connect", ep)  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     assert "rms px" in result.stdout and f"wrote {live}" in result.stdout
+    # 12 sets over 12 s of the board's motion: 0.5 to 2.8 mm in seven runs; 16 sets over 8 s
+    # saw too few poses and reached 5.5 mm
     for name, (mm, deg) in _errors(live).items():
         assert mm < 4.0 and deg < 0.15, (name, mm, deg, result.stdout)
 
