@@ -16,7 +16,6 @@ from conftest import endpoint, free_port, wait_until
 
 from capture_service.client import CaptureClient
 from capture_service.denoise import SHIPPED_MODEL
-from capture_service.denoise.worker import CONNECT_WAIT_S
 
 pytestmark = pytest.mark.slow
 
@@ -127,22 +126,23 @@ def test_a_worker_started_first_waits_for_the_service(service_process):
 
 
 def test_a_worker_gives_up_where_nothing_answers_unless_told_to_wait(service_process):
-    """Zenoh cannot tell a refused identity from a router that is not up: by default the
-    worker stops after CONNECT_WAIT_S of trying with one line naming the endpoint (exit 2);
-    with --wait it keeps trying (the behaviour before)."""
+    """Zenoh cannot tell a refused identity from a router that is not up: the worker stops
+    after `--wait S` seconds of trying (CONNECT_WAIT_S by default) with one line naming the
+    endpoint (exit 2); `--wait` alone keeps trying."""
     ep = endpoint(free_port())  # nothing listens there
-    bounded = service_process("denoise", "--connect", ep)
+    bound = 4.0  # the default's 30 s works the same way, only slower to watch
+    bounded = service_process("denoise", "--connect", ep, "--wait", f"{bound:g}")
     forever = service_process("denoise", "--connect", ep, "--wait")
     assert wait_until(lambda: "waiting for a capture service" in bounded.output, 60), bounded.output
     began = time.monotonic()  # the first attempt failed (loading the model came before)
-    assert bounded.wait(CONNECT_WAIT_S + 30) == 2, bounded.output
+    assert bounded.wait(bound + 30) == 2, bounded.output
     waited = time.monotonic() - began
     # it gave up after the bound, not before, and not much after it (a loaded machine)
-    assert CONNECT_WAIT_S - 2 <= waited <= CONNECT_WAIT_S + 15, waited
+    assert bound - 2 <= waited <= bound + 15, waited
     out = bounded.output
     errors = [line for line in out.splitlines() if "error" in line.lower()]
     assert errors == [
-        f"capture-service: error: Unable to connect to {ep} (tried for {CONNECT_WAIT_S:g} s): "
+        f"capture-service: error: Unable to connect to {ep} (tried for {bound:g} s): "
         "nothing answers there, or it refused this identity; check that the router runs, and "
         "the certificate, user and password in the Zenoh config (docs/security.md); `--wait` "
         "keeps trying"
