@@ -44,9 +44,10 @@ def _add_zenoh_flags(p: argparse.ArgumentParser, listen_default: str) -> None:
 def _add_engine_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--engine",
-        choices=["onnxruntime", "openvino"],
+        choices=["onnxruntime", "openvino", "auto"],
         default="onnxruntime",
-        help="what runs the network (onnxruntime; openvino is faster on CPUs)",
+        help="what runs the network (onnxruntime; openvino is faster on CPUs; auto times both "
+        "at start-up and keeps the faster)",
     )
     p.add_argument(
         "--precision",

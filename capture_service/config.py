@@ -266,10 +266,13 @@ class DenoiserConfig(_Model):
         "d415_guarded.onnx (models/ of the source tree, carried in the wheel); d415_chain.onnx "
         "and d415_filtered.onnx are the earlier models, still there to name.",
     )
-    engine: Literal["onnxruntime", "openvino"] = Field(
+    engine: Literal["openvino", "onnxruntime", "auto"] = Field(
         "openvino",
         description="What runs the network: the OpenVINO runtime (CPU; the same output as "
-        "onnxruntime, faster there) or onnxruntime (the reference; GPU providers).",
+        "onnxruntime, faster there for the shipped models), onnxruntime (the reference; GPU "
+        "providers), or auto: both CPU engines timed on three frames at start-up and the "
+        "faster kept, named in the log and the status (for another model or CPU; it adds "
+        "those calls to the start-up, about 6 s for the shipped model on 2 cores).",
     )
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
@@ -300,7 +303,7 @@ class DenoiserConfig(_Model):
                 f"denoiser.isolation process runs the network; kind {self.kind} is a filter "
                 "that runs in the service: use isolation thread"
             )
-        if self.precision == "bf16" and self.engine != "openvino":
+        if self.precision == "bf16" and self.engine == "onnxruntime":
             raise ValueError(
                 "denoiser.precision bf16 needs denoiser.engine openvino (onnxruntime has no "
                 "bf16 convolutions on CPUs)"

@@ -8,7 +8,7 @@ denoiser:
   enabled: true
   kind: onnx              # or bilateral, or realsense (librealsense's filters; no model)
   model: null             # the shipped d415_guarded.onnx; or a path (relative to this file)
-  engine: openvino        # or onnxruntime: the reference, and GPU providers
+  engine: openvino        # or onnxruntime: the reference, and GPU providers; or auto
   precision: fp32         # bf16: no faster for this model, and less accurate
   providers: [cpu]        # onnxruntime's: e.g. [tensorrt, cuda, cpu] on a GPU host
   threads: 1

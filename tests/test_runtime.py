@@ -80,3 +80,24 @@ def test_the_serving_path_never_imports_torch():
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+
+
+def test_the_auto_engine_times_both_engines_and_keeps_the_faster():
+    den = Denoiser(SHIPPED_MODEL, engine="auto", warmup_shape=(96, 128))
+    assert set(den.engine_ms) == {"openvino", "onnxruntime"}
+    assert all(ms > 0 for ms in den.engine_ms.values())
+    faster = min(den.engine_ms, key=lambda k: den.engine_ms[k])
+    on_openvino = den.providers[0].startswith("OpenVINO")
+    assert on_openvino == (faster == "openvino"), (den.engine_ms, den.providers)
+    reference = Denoiser(SHIPPED_MODEL, engine="onnxruntime", warmup_shape=(96, 128))
+    depth = np.full((96, 128), 1500, np.uint16)
+    depth[40:60, 50:80] = 0
+    depth[::7] += 9  # something to smooth
+    assert (
+        np.abs(den.denoise(depth, 0.001).astype(int) - reference.denoise(depth, 0.001)).max() <= 1
+    )
+
+
+def test_bf16_or_a_gpu_provider_settles_the_auto_engine_without_timing():
+    den = Denoiser(SHIPPED_MODEL, engine="auto", precision="bf16", warmup_shape=(96, 128))
+    assert den.engine_ms == {} and den.providers[0].startswith("OpenVINO CPU")

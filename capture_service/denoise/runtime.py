@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
-ENGINES = ("onnxruntime", "openvino")
+ENGINES = ("auto", "onnxruntime", "openvino")
+AUTO_CALLS = 3  # timed calls per engine when `engine` is auto (after each one's warm-up)
 PRECISIONS = ("fp32", "bf16")
 
 # config names -> onnxruntime providers, in the order they are preferred
@@ -165,7 +166,7 @@ class Denoiser:
             raise ModelError(f"unknown engine {engine!r}; choose from {list(ENGINES)}")
         if precision not in PRECISIONS:
             raise ModelError(f"unknown precision {precision!r}; choose from {list(PRECISIONS)}")
-        if precision == "bf16" and engine != "openvino":
+        if precision == "bf16" and engine == "onnxruntime":
             raise ModelError(
                 "precision bf16 needs engine openvino (onnxruntime has no bf16 convolutions "
                 "on CPUs); use precision fp32 or engine openvino"
@@ -180,9 +181,12 @@ class Denoiser:
                 " the file is truncated or not the model the card describes: export it again"
             )
 
-        def load() -> _OnnxRuntimeEngine | OpenVinoEngine:
+        batch = np.full((1, 1, *warmup_shape), 1.5, np.float32)
+        self.engine_ms: dict[str, float] = {}  # engine: ms per call, where `auto` timed them
+
+        def load(name: str) -> _OnnxRuntimeEngine | OpenVinoEngine:
             built: _OnnxRuntimeEngine | OpenVinoEngine
-            if engine == "openvino":
+            if name == "openvino":
                 from capture_service.denoise.openvino_engine import OpenVinoEngine
 
                 built = OpenVinoEngine(path, precision, threads, streams)
@@ -193,22 +197,46 @@ class Denoiser:
                     f"{path}: model inputs are {sorted(built.input_names)}, expected depth and mask"
                 )
             t0 = time.perf_counter()
-            batch = np.full((1, 1, *warmup_shape), 1.5, np.float32)
             built.run(batch, np.ones_like(batch))  # warm-up (and, for openvino, compile)
             self.warmup_ms = 1000 * (time.perf_counter() - t0)
             return built
 
-        self._engine = _lowered(nice, load)
+        def fastest() -> _OnnxRuntimeEngine | OpenVinoEngine:
+            """Both engines timed on a frame of the warm-up size; the faster one kept. A GPU
+            provider or bf16 decides without timing: only one engine has it."""
+            gpu = any(p in ("tensorrt", "cuda") for p in providers or [])
+            if gpu or precision == "bf16":
+                return load("onnxruntime" if gpu else "openvino")
+            best: tuple[float, float, _OnnxRuntimeEngine | OpenVinoEngine] | None = None
+            for name in ("openvino", "onnxruntime"):
+                built = load(name)
+                calls = []
+                for _ in range(AUTO_CALLS):
+                    t0 = time.perf_counter()
+                    built.run(batch, np.ones_like(batch))
+                    calls.append(1000 * (time.perf_counter() - t0))
+                self.engine_ms[name] = float(np.median(calls))
+                if best is None or self.engine_ms[name] < best[0]:
+                    best = (self.engine_ms[name], self.warmup_ms, built)
+            assert best is not None
+            self.warmup_ms = best[1]  # the kept engine's
+            return best[2]
+
+        self._engine = _lowered(nice, fastest if engine == "auto" else lambda: load(engine))
         self.providers = self._engine.providers
         self.precision = self._engine.precision
         # bf16 changes the output (by millimetres): say so wherever the model is named
         suffix = "+bf16" if self.precision == "bf16" else ""
         self.model_id = f"{self.card.name}@{self.card.sha256[:12]}{suffix}"
+        timed = ", ".join(f"{k} {v:.1f} ms" for k, v in self.engine_ms.items())
         log.info(
-            "denoiser %s on %s (warm-up %.0f ms)",
+            "denoiser %s on %s (warm-up %.0f ms%s)",
             self.model_id,
             ", ".join(self.providers),
             self.warmup_ms,
+            f"; the faster of {timed} per {warmup_shape[1]}x{warmup_shape[0]} call"
+            if timed
+            else "",
         )
 
     def denoise_metres(self, depth_m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
