@@ -188,7 +188,20 @@ class MockRig:
                 open_ = [c for c in cameras if c.batch_open()]
                 if not open_:
                     break
-                min(open_, key=lambda c: c.next_render_time_ns()).render_next()
+                cam = min(open_, key=lambda c: c.next_render_time_ns())
+                # Keep pace with the other workers' cameras: a trigger is rendered only once
+                # every camera still rendering has reached it. On a host too slow to render
+                # ahead of real time the cameras then fall behind together, as the frames of
+                # hardware-synchronised cameras arrive together, instead of one worker's
+                # cameras lagging the other's beyond the sync deadline (every set partial).
+                lagging = min(c.next_render_time_ns() for c in self.cameras if c.batch_open())
+                if cam.next_render_time_ns() > lagging + self.period_ns / 2:
+                    with self._render_cond:
+                        self._render_cond.wait(0.002)
+                    continue
+                cam.render_next()
+                with self._render_cond:
+                    self._render_cond.notify_all()
 
     def wall_ns(self, mono_ns: int) -> int:
         return mono_ns + self.wall_minus_mono_ns
