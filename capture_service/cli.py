@@ -967,10 +967,25 @@ def cmd_train(args: argparse.Namespace) -> int:
         data=str(args.data) if args.data else None,
         huber_m=args.huber, flying_weight=args.flying_weight,
     )  # fmt: skip
-    history = trainer.train(
-        args.output, settings, resume=args.resume,
-        time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
-    )  # fmt: skip
+
+    # SIGTERM (kill, systemd) and SIGINT stop the run through the trainer's final save; a job
+    # a shell starts in the background inherits SIGINT ignored, and Python then never raises
+    # KeyboardInterrupt for it, so both are installed here explicitly
+    def stop_training(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt
+
+    before = {n: signal.signal(n, stop_training) for n in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        history = trainer.train(
+            args.output, settings, resume=args.resume,
+            time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
+        )  # fmt: skip
+    except KeyboardInterrupt:
+        print(f"stopped: {args.output} holds the run so far; `capture-service train -o {args.output} --resume` goes on", file=sys.stderr)  # fmt: skip
+        return 130
+    finally:
+        for n, handler in before.items():
+            signal.signal(n, handler)
     run = history["runs"][-1]
     print(f"wrote {args.output}: {run['steps']} steps in {run['wall_time_s']} s")
     return 0

@@ -163,3 +163,38 @@ def test_a_run_can_start_from_a_network_of_another_form_with_the_same_weights(tm
     assert all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(UserError, match="pass --form chain"):
         train(tmp_path / "f.pt", TrainSettings(**TINY | {"form": "filtered", "init": str(chain)}))
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_a_training_run_started_in_the_background_stops_with_its_checkpoint(tmp_path, signame):
+    """As a shell starts a background job, with SIGINT ignored: `kill -INT` and `kill` (TERM)
+    still end the run through its final save, with a line saying how to go on."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import torch
+
+    out, log = tmp_path / "bg.pt", tmp_path / "bg.log"
+    args = ["train", "-o", str(out), "--steps", "100000", "--batch", "1", "--crop", "64",
+            "--ndf", "2", "--threads", "1", "--validate-every", "100000", "--checkpoint-every", "3600"]  # fmt: skip
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "capture_service", *args], stdout=subprocess.DEVNULL, stderr=err,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 120
+            while "step " not in log.read_text() and time.monotonic() < deadline:
+                time.sleep(0.2)  # until its first progress line
+            proc.send_signal(getattr(signal, signame))
+            proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = log.read_text()
+    assert proc.returncode == 130, text[-2000:]
+    assert "--resume` goes on" in text and "Traceback" not in text
+    assert torch.load(out, weights_only=False)["step"] > 0
