@@ -97,15 +97,17 @@ def test_a_slave_without_its_sync_cable_is_reported(tmp_path, service_process):
     assert not load_config(config).cameras[2].mock.sync_cable
     port = free_port()
     service = service_process(
-        "run", "--config", str(config), "--listen", endpoint(port), "--duration", "20"
+        "run", "--config", str(config), "--listen", endpoint(port), "--duration", "60"
     )
     with CaptureClient(connect=[endpoint(port)]) as client:
 
         def reported() -> list[dict]:
-            answers = client.status("mock", timeout=1.0)
+            # the service denoises beside four cameras: on a loaded 2-core host an answer
+            # can take more than a second
+            answers = client.status("mock", timeout=3.0)
             return answers[0]["sync"]["problems"] if answers else []
 
-        assert wait_until(lambda: reported() != [], 10), service.output[-2000:]
+        assert wait_until(lambda: reported() != [], 40), service.output[-2000:]
         problems = reported()
     service.stop()
     assert [(p["camera"], p["kind"]) for p in problems] == [("cam2", "free_running")]
