@@ -28,11 +28,17 @@ class DropOldest(Generic[T]):
     def push(self, item: T) -> bool:
         """Append `item`; True when the oldest was dropped to make room."""
         full = len(self._items) >= self.capacity
-        if full:
-            self._items.popleft()
+        self.push_evicting(item)
+        return full
+
+    def push_evicting(self, item: T) -> T | None:
+        """Append `item`; the oldest item when it was dropped to make room, else None."""
+        evicted = None
+        if len(self._items) >= self.capacity:
+            evicted = self._items.popleft()
             self.dropped += 1
         self._items.append(item)
-        return full
+        return evicted
 
     def pop(self) -> T | None:
         """The oldest item, or None when empty."""

@@ -2,7 +2,8 @@
 
 Callers (the service's dispatch thread, the denoise workers, the `view` command) only put
 items into a bounded queue and return; one daemon thread, niced like the denoise workers, does
-the logging. A full queue drops its oldest item (counted in `dropped`); an error while logging
+the logging. A full queue drops its oldest item (counted in `dropped` for a set,
+`denoised_dropped` for a denoised map); an error while logging
 is counted in `errors` and logged, and the thread carries on.
 """
 
@@ -80,7 +81,8 @@ class LoggerCounters:
     skipped: int = 0  # sets left out by every_nth
     logged: int = 0  # sets logged
     denoised_logged: int = 0
-    dropped: int = 0  # items pushed out of the full queue
+    dropped: int = 0  # sets pushed out of the full queue
+    denoised_dropped: int = 0  # denoised maps pushed out of it
     errors: int = 0
     log_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
 
@@ -225,8 +227,13 @@ class RigLogger:
         with self._cond:
             if self._closing:
                 return False
-            if self._items.push(item):
+            # sets and denoised maps share the queue; `dropped` counts sets, so that logged +
+            # dropped is what was submitted
+            evicted = self._items.push_evicting(item)
+            if isinstance(evicted, _SetItem):
                 self.counters.dropped += 1
+            elif evicted is not None:
+                self.counters.denoised_dropped += 1
             self._cond.notify()
         return True
 
@@ -241,6 +248,7 @@ class RigLogger:
             "logged": c.logged,
             "denoised_logged": c.denoised_logged,
             "dropped": c.dropped,
+            "denoised_dropped": c.denoised_dropped,
             "errors": c.errors,
             "log_ms_p50": None if p50 is None else round(p50, 3),
         }
