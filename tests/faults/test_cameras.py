@@ -57,12 +57,14 @@ def test_faults_keep_the_other_cameras_streaming_and_the_unplugged_one_returns(
         n = sum(1 for t in arrivals[cam] if start + t0 * 1e9 <= t < start + t1 * 1e9)
         return n / (t1 - t0)
 
-    # the healthy cameras keep their full rate, also while cam3 is away (2 s .. 5 s)
-    assert rate("cam0", 2.5, 4.5) > 26
-    assert rate("cam2", 2.5, 4.5) > 24
+    # the healthy cameras keep their rate while cam3 is away (2 s .. 5 s), and cam3 comes back
+    # on its own and streams again at theirs. Relative to the rate before: on a host too slow
+    # to render the mock rig in real time every camera runs below 30 fps, and did before too.
+    before = {cam: rate(cam, 0.2, 1.8) for cam in ("cam0", "cam2")}
+    assert rate("cam0", 2.5, 4.5) > max(20, 0.85 * before["cam0"]), before
+    assert rate("cam2", 2.5, 4.5) > max(18, 0.8 * before["cam2"]), before
     assert rate("cam3", 2.5, 4.5) == 0
-    # cam3 comes back on its own and streams again
-    assert rate("cam3", 6.5, 8.5) > 26
+    assert rate("cam3", 6.5, 8.5) > max(20, 0.85 * rate("cam0", 6.5, 8.5))
     for cam, n in published.items():
         assert len(arrivals[cam]) >= 0.99 * n
 
