@@ -1,11 +1,13 @@
 """The two hand-offs between threads that never block the producer.
 
-Neither locks: each lives inside its owner's lock or condition, which guards it together with
-the owner's other state and does the waiting and waking.
+`DropOldest` does not lock: it lives inside its owner's lock, which guards it together with the
+owner's other state. `NewestWins` is the whole hand-off between producers and the consumer
+threads that wait on it, so it holds its own condition.
 """
 
 from __future__ import annotations
 
+import threading
 from collections import deque
 from collections.abc import Hashable
 from typing import Generic, TypeVar
@@ -57,26 +59,52 @@ class DropOldest(Generic[T]):
 class NewestWins(Generic[K, T]):
     """One waiting item per key: offering a newer one replaces (skips, counted in `skipped`)
     the one still waiting, so a slow consumer always gets the newest and never a backlog.
-    Keys are taken in the order they first became waiting."""
+    Keys are taken in the order they first became waiting. Thread-safe: producers `offer`,
+    consumer threads block in `wait_take` until an item waits or the hand-off is closed."""
 
     def __init__(self) -> None:
+        self.offered = 0
         self.skipped = 0
         self._waiting: dict[K, T] = {}
+        self._cond = threading.Condition()
+        self._closed = False
 
     def offer(self, key: K, item: T) -> bool:
         """Make `item` the one waiting for `key`; True when it replaced an older one."""
-        replaced = key in self._waiting
-        if replaced:
-            self.skipped += 1
-        self._waiting[key] = item
-        return replaced
+        with self._cond:
+            self.offered += 1
+            replaced = key in self._waiting
+            if replaced:
+                self.skipped += 1
+            self._waiting[key] = item
+            self._cond.notify()
+            return replaced
 
     def take(self) -> tuple[K, T] | None:
         """The longest-waiting key and its (newest) item, or None when nothing waits."""
+        with self._cond:
+            return self._take()
+
+    def wait_take(self) -> tuple[K, T] | None:
+        """Block until an item waits and take it, as `take`; None once `close` was called
+        (a consumer's signal to end; what still waits is left)."""
+        with self._cond:
+            while not self._waiting and not self._closed:
+                self._cond.wait()
+            return None if self._closed else self._take()
+
+    def close(self) -> None:
+        """Wake every consumer blocked in `wait_take`; from now on it returns None."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def _take(self) -> tuple[K, T] | None:
         if not self._waiting:
             return None
         key = next(iter(self._waiting))
         return key, self._waiting.pop(key)
 
     def __len__(self) -> int:
-        return len(self._waiting)
+        with self._cond:
+            return len(self._waiting)

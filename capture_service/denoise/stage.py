@@ -88,9 +88,7 @@ class DenoiseStage:
     def __init__(self, denoiser: DepthDenoiser, publish: PublishDenoised, workers: int = 1) -> None:
         self.denoiser = denoiser
         self._publish = publish
-        self._cond = threading.Condition()
         self._newest: NewestWins[str, FrameSet] = NewestWins()  # one key: the rig
-        self._stop = False
         self.stats = DenoiseStats()
         # several workers update the statistics and status() reads them from another thread
         self._stats_lock = threading.Lock()
@@ -103,16 +101,13 @@ class DenoiseStage:
 
     def submit(self, fs: FrameSet) -> None:
         """Offer the newest set (never blocks). An older set still waiting is skipped."""
-        with self._cond, self._stats_lock:
+        replaced = self._newest.offer("rig", fs)
+        with self._stats_lock:
             self.stats.sets_in += 1
-            if self._newest.offer("rig", fs):
-                self.stats.skipped += 1
-            self._cond.notify()
+            self.stats.skipped += replaced
 
     def close(self, timeout_s: float = 10.0) -> None:
-        with self._cond:
-            self._stop = True
-            self._cond.notify_all()
+        self._newest.close()
         for t in self._threads:
             t.join(timeout_s)
 
@@ -120,14 +115,7 @@ class DenoiseStage:
         # Capture comes first: the worker runs niced, so on a small host the readers and
         # publishers keep their rate and denoising takes what CPU is left.
         lower_this_thread(WORKER_NICE, "the denoise worker")
-        while True:
-            with self._cond:
-                while not self._newest and not self._stop:
-                    self._cond.wait()
-                if self._stop:
-                    return
-                taken = self._newest.take()
-            assert taken is not None
+        while (taken := self._newest.wait_take()) is not None:
             _, fs = taken
             for frame in fs.frames.values():
                 try:

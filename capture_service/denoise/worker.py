@@ -89,13 +89,9 @@ class DenoiseWorker:
         self.shm = ShmPayloads(shm_pool_bytes)
         self.denoiser = denoiser
         self.prefix = prefix
-        self._cond = threading.Condition()
         self._newest: NewestWins[str, zenoh.Sample] = NewestWins()  # by raw key
-        self._stop = False
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self.received = 0
         self.done = 0
-        self.skipped = 0
         self.rejections = Rejections(log, "the denoise worker")
         self._sub = session.declare_subscriber(f"{prefix}/{rig}/*/depth/raw", self._on_sample)
         # consumers (and the service's status) can tell that a worker is there
@@ -105,22 +101,10 @@ class DenoiseWorker:
         self._thread.start()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        with self._cond:
-            key = str(sample.key_expr)
-            self.received += 1
-            if self._newest.offer(key, sample):
-                self.skipped += 1
-            self._cond.notify()
+        self._newest.offer(str(sample.key_expr), sample)
 
     def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._newest and not self._stop:
-                    self._cond.wait()
-                if self._stop:
-                    return
-                taken = self._newest.take()
-            assert taken is not None
+        while (taken := self._newest.wait_take()) is not None:
             key, sample = taken
             try:
                 self._denoise(key, sample)
@@ -156,16 +140,14 @@ class DenoiseWorker:
 
     def stats(self) -> dict[str, Any]:
         return {
-            "received": self.received,
+            "received": self._newest.offered,
             "done": self.done,
-            "skipped": self.skipped,
+            "skipped": self._newest.skipped,
             "rejected": self.rejections.total,
         }
 
     def close(self) -> None:
-        with self._cond:
-            self._stop = True
-            self._cond.notify_all()
+        self._newest.close()
         self._thread.join(10)
         self._sub.undeclare()
         self._token.undeclare()
