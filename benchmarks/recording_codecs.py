@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from common import write_report
 
 from capture_service.config import default_mock_config
-from capture_service.recording.format import _PNG_PARAMS, _decode_npy_zst, encode_image, zstd
+from capture_service.recording.format import PNG_PARAMS, decode_npy_zst, encode_image, zstd
 from capture_service.sources.mock.rig import MockRig
 
 REAL_FRAME = Path(__file__).resolve().parents[1] / "tests/data/d415_real/0_M11_depth_0.png"
@@ -82,13 +82,13 @@ def _planes(compress: Callable[[Any], bytes], decompress: Callable[[bytes], byte
 
 
 def _v2_decode(data: bytes, like: np.ndarray) -> np.ndarray:
-    return _decode_npy_zst(data)
+    return decode_npy_zst(data)
 
 
 def candidates() -> dict[str, tuple[Encode, Decode]]:
     """Each candidate by name; zstandard and lz4 only where installed (not dependencies)."""
     out = {
-        "png (recorder v1: level 1, RLE, SUB)": _png(_PNG_PARAMS),
+        "png (recorder v1: level 1, RLE, SUB)": _png(PNG_PARAMS),
         "png level 0 (stored)": _png([cv2.IMWRITE_PNG_COMPRESSION, 0]),
         "png level 1 (default strategy)": _png([cv2.IMWRITE_PNG_COMPRESSION, 1]),
         "recorder v2: zstd 1 of NPY (compression.zstd)": (encode_image, _v2_decode),

@@ -19,8 +19,9 @@ from types import FrameType
 from typing import Any
 
 from capture_service import __version__
-from capture_service.denoise import SHIPPED_MODEL
+from capture_service.denoise import DEFAULT_ENGINE, SHIPPED_MODEL
 from capture_service.errors import UserError
+from capture_service.fileio import write_atomic
 
 log = logging.getLogger("capture_service")
 
@@ -45,9 +46,10 @@ def _add_engine_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--engine",
         choices=["onnxruntime", "openvino", "auto"],
-        default="onnxruntime",
-        help="what runs the network (onnxruntime; openvino is faster on CPUs; auto times both "
-        "at start-up and keeps the faster)",
+        default=DEFAULT_ENGINE,
+        help=f"what runs the network ({DEFAULT_ENGINE}, as in the config; openvino is faster "
+        "on CPUs, onnxruntime is the reference and has the GPU providers; auto times both at "
+        "start-up and keeps the faster)",
     )
     p.add_argument(
         "--precision",
@@ -285,7 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_engine_flags(denoise)
     denoise.add_argument(
-        "--providers", default="cpu", help="onnxruntime providers, e.g. tensorrt,cuda,cpu (cpu)"
+        "--providers",
+        default="cpu",
+        help="onnxruntime providers, e.g. tensorrt,cuda,cpu (cpu); GPU ones with --engine onnxruntime",
     )
     denoise.add_argument("--threads", type=int, metavar="N", help="inference threads (all cores)")
     denoise.add_argument(
@@ -838,9 +842,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if tty:
         print(file=sys.stderr)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(result.to_yaml(base_text), encoding="utf-8")
-    os.replace(tmp, args.out)
+    write_atomic(args.out, result.to_yaml(base_text).encode("utf-8"))
     print(result.report())
     print(f"wrote {args.out}; point the config's `calibration:` at it")
     return 0

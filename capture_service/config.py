@@ -13,9 +13,10 @@ from typing import Any, Literal, get_args
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from capture_service.denoise import DEFAULT_ENGINE, GPU_PROVIDERS
 from capture_service.errors import ConfigError
 from capture_service.frames import Backend, SyncRole
-from capture_service.yaml_lines import line_of as _line_of
+from capture_service.yaml_lines import load_with_lines, where
 
 # A Zenoh key chunk: rig and camera names become parts of key expressions.
 KEY_CHUNK = r"^[A-Za-z0-9_\-]+$"
@@ -267,7 +268,7 @@ class DenoiserConfig(_Model):
         "and d415_filtered.onnx are the earlier models, still there to name.",
     )
     engine: Literal["openvino", "onnxruntime", "auto"] = Field(
-        "openvino",
+        DEFAULT_ENGINE,
         description="What runs the network: the OpenVINO runtime (CPU; the same output as "
         "onnxruntime, faster there for the shipped models), onnxruntime (the reference; GPU "
         "providers), or auto: both CPU engines timed on three frames at start-up and the "
@@ -307,6 +308,12 @@ class DenoiserConfig(_Model):
             raise ValueError(
                 "denoiser.precision bf16 needs denoiser.engine openvino (onnxruntime has no "
                 "bf16 convolutions on CPUs)"
+            )
+        gpu = [p for p in self.providers if p in GPU_PROVIDERS]
+        if gpu and self.engine == "openvino":
+            raise ValueError(
+                f"denoiser.providers {', '.join(gpu)} are onnxruntime's: set denoiser.engine "
+                "onnxruntime (or auto) to use them"
             )
         return self
 
@@ -550,18 +557,7 @@ def load_config(path: str | Path) -> ServiceConfig:
 def parse_config(
     text: str, source: str = "<config>", base_dir: Path | None = None
 ) -> ServiceConfig:
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        where = f"{source}:{mark.line + 1}" if mark else source
-        msg = f"{where}: invalid YAML: {exc.problem or exc}"
-        if exc.context and exc.context_mark and exc.context_mark is not mark:
-            msg += f" ({exc.context} at line {exc.context_mark.line + 1})"
-        raise ConfigError(msg) from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{source}: invalid YAML: {exc}") from None
+    data, root = load_with_lines(text, source)
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -600,19 +596,17 @@ def _check_files(config: ServiceConfig, root: yaml.Node | None, source: str) -> 
     folder = config.replay.recording
     replayed = config.cameras[0].backend == "replay"
     if replayed and folder is not None and not (folder / "session.json").is_file():
-        line = _line_of(root, ("replay", "recording"))
-        where = f"{source}:{line}" if line else source
+        at = where(source, root, ("replay", "recording"))
         raise ConfigError(
-            f"{where}: replay.recording: {folder} holds no recording (no session.json); "
+            f"{at}: replay.recording: {folder} holds no recording (no session.json); "
             "name a folder that `capture-service record` wrote"
         )
     for loc, path in named:
         if path is not None and not path.is_file():
-            line = _line_of(root, loc)
-            where = f"{source}:{line}" if line else source
+            at = where(source, root, loc)
             key = ".".join(str(p) for p in loc)
             raise ConfigError(
-                f"{where}: {key}: no such file {path}; fix the path (relative paths are taken "
+                f"{at}: {key}: no such file {path}; fix the path (relative paths are taken "
                 "from the config file's folder)"
             )
 
@@ -640,8 +634,7 @@ def _describe(exc: ValidationError, root: yaml.Node | None, source: str) -> str:
     for err in exc.errors():
         loc: Sequence[int | str] = err["loc"]
         key = ".".join(str(p) for p in loc) or "(top level)"
-        line = _line_of(root, loc)
-        where = f"{source}:{line}" if line else source
+        at = where(source, root, loc)
         if err["type"] == "extra_forbidden":
             field = loc[-1] if loc else "?"
             msg = f"unknown key {field!r}; remove it or check its spelling"
@@ -658,7 +651,7 @@ def _describe(exc: ValidationError, root: yaml.Node | None, source: str) -> str:
                 and not isinstance(err["input"], dict | list)
             ):
                 msg += f" (got {err['input']!r})"
-        lines.append(f"{where}: {msg}")
+        lines.append(f"{at}: {msg}")
     return "\n".join(lines) if len(lines) > 1 else lines[0]
 
 

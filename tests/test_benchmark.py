@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from capture_service.denoise.benchmark import _combined, held_out_frames, verdict
+from capture_service.denoise.benchmark import combined_metrics, held_out_frames, verdict
 from capture_service.sources.mock.worlds import HELD_OUT_FAMILIES, HELD_OUT_NOISE
 
 
@@ -26,7 +26,7 @@ def results(rows_by_group):
         "synthetic": groups,
         "kinds": {n: "raw" if n == "raw" else ("model" if n == "net" else "filter") for n in names},
     }
-    out["overall"] = {n: _combined(groups, n) for n in names}
+    out["overall"] = {n: combined_metrics(groups, n) for n in names}
     return out
 
 
@@ -59,7 +59,7 @@ def test_combined_errors_are_pixel_weighted():
         "a": {"raw": metrics(10, 10, pixels=3000)},
         "b": {"raw": metrics(20, 20, pixels=1000)},
     })["synthetic"]  # fmt: skip
-    c = _combined(groups, "raw")
+    c = combined_metrics(groups, "raw")
     assert c["mae_mm"] == 12.5
     assert c["rmse_mm"] == round(float(np.sqrt((3 * 100 + 400) / 4)), 3)
 

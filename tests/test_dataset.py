@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from test_export_ddd import CAMERAS, SCALES, frameset, record, rig, session, stream_intrinsics
 
+from capture_service.multiview import WorldSet
 from capture_service.recording import format as recording_format
 from capture_service.recording.dataset import DatasetError, MultiViewDataset, depth_to_mm
 from capture_service.recording.device_repository import repository_matrix
 from capture_service.recording.export_ddd import export_ddd
 from capture_service.recording.format import RecordingError, RecordingWriter
-from capture_service.sources.mock.worlds import WorldSet
 
 W, H = 96, 54  # small: these tests are about bookkeeping, the export test uses 640x360
 

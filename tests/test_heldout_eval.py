@@ -20,7 +20,7 @@ def plane(h: int = 48, w: int = 64) -> np.ndarray:
     return z.astype(np.uint16)
 
 
-def static_views(setting: str = "stereo_plain", n: int = 2, frames: int = 4) -> list[E.View]:
+def static_views(setting: str = "stereo_plain", n: int = 2, frames: int = 4) -> list[E.StaticView]:
     rng = np.random.default_rng(11)
     out = []
     for i in range(n):
@@ -29,7 +29,7 @@ def static_views(setting: str = "stereo_plain", n: int = 2, frames: int = 4) -> 
         for _ in range(frames):
             noisy, truth = heldout_noise.apply(clean, FX, setting, rng)
             captures.append(noisy)
-        out.append(E.View(f"w{i}", "test", setting, "cam0", captures, truth))
+        out.append(E.StaticView(f"w{i}", "test", setting, "cam0", captures, truth))
     return out
 
 
@@ -49,10 +49,10 @@ class Offset:
         return out
 
 
-def offset_views() -> list[E.View]:
+def offset_views() -> list[E.StaticView]:
     truth = plane()
     raw = (truth - 40).astype(np.uint16)  # 40 mm too near everywhere
-    return [E.View("w0", "test", "none", "cam0", [raw], truth)]
+    return [E.StaticView("w0", "test", "none", "cam0", [raw], truth)]
 
 
 def test_tuning_widens_its_grid_until_the_optimum_is_inside():

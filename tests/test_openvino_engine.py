@@ -17,8 +17,8 @@ from capture_service.cli import DEFAULT_MODEL, main  # noqa: E402
 from capture_service.config import DenoiserConfig  # noqa: E402
 from capture_service.denoise.openvino_engine import (  # noqa: E402
     OpenVinoEngine,
-    _output_layer_inputs,
-    _Program,
+    OpenVinoProgram,
+    output_layer_inputs,
 )
 from capture_service.denoise.runtime import Denoiser  # noqa: E402
 from capture_service.errors import ModelError  # noqa: E402
@@ -133,7 +133,9 @@ def test_the_cut_model_chained_computes_what_the_whole_one_does(direct_model):
     assert split is not None
     head, tail = split
     assert [p.get_partial_shape()[1].get_length() for p in tail.get_parameters()] == [8, 1]
-    chain = _Program([engine._compile(head, "fp32"), engine._compile(tail, "fp32")], "").requests()
+    chain = OpenVinoProgram(
+        [engine._compile(head, "fp32"), engine._compile(tail, "fp32")], ""
+    ).requests()
     whole = engine._compile(model, "fp32").create_infer_request()
     for seed in (0, 1):  # twice: the chain's shared tensors must carry the new frame through
         depth = sparse_depth((1, 1, 96, 160), seed)
@@ -164,7 +166,7 @@ def test_a_model_without_the_networks_output_layer_runs_whole(tmp_path, caplog):
     path = tmp_path / "identity.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
     engine = OpenVinoEngine(path, "bf16", threads=1, streams=1)
-    assert _output_layer_inputs(engine.model) is None
+    assert output_layer_inputs(engine.model) is None
     depth = sparse_depth((1, 1, 32, 48))
     mask = (depth > 0).astype(np.float32)
     with caplog.at_level("WARNING"):
@@ -182,6 +184,21 @@ def test_bf16_without_the_openvino_engine_is_refused():
         Denoiser(DEFAULT_MODEL, engine="tensorflow")
     with pytest.raises(ValueError, match=r"bf16 needs denoiser\.engine openvino"):
         DenoiserConfig(enabled=True, model=DEFAULT_MODEL, engine="onnxruntime", precision="bf16")
+
+
+def test_gpu_providers_with_the_openvino_engine_are_refused_not_ignored():
+    with pytest.raises(
+        ModelError, match="providers cuda are onnxruntime's: use engine onnxruntime"
+    ):
+        Denoiser(DEFAULT_MODEL, engine="openvino", providers=["cuda", "cpu"])
+    with pytest.raises(ValueError, match=r"providers tensorrt, cuda are onnxruntime's: set denoiser\.engine onnxruntime"):  # fmt: skip
+        DenoiserConfig(engine="openvino", providers=["tensorrt", "cuda", "cpu"])
+    assert DenoiserConfig(engine="auto", providers=["cuda", "cpu"]).engine == "auto"
+    # the command line's default engine is the config's
+    from capture_service.cli import build_parser
+
+    args = build_parser().parse_args(["denoise"])
+    assert args.engine == DenoiserConfig().engine == "openvino"
 
 
 def test_a_missing_openvino_package_is_a_clear_error(monkeypatch):

@@ -15,7 +15,7 @@ from capture_service.errors import UserError  # noqa: E402
 from capture_service.sources.mock.worlds import WorldRenderer  # noqa: E402
 from capture_service.training.data import world_batch  # noqa: E402
 from capture_service.training.network import DenoiserNet  # noqa: E402
-from capture_service.training.trainer import TrainSettings, _self_supervised, train  # noqa: E402
+from capture_service.training.trainer import TrainSettings, self_supervised_step, train  # noqa: E402
 
 TINY = dict(steps=6, batch=2, crop=48, threads=1, validate_every=3, validation_crop=(48, 64),
             checkpoint_every_s=1e9, ndf=4, bf16=False)  # fmt: skip
@@ -75,7 +75,7 @@ def test_self_supervised_training_runs_without_the_truth(tmp_path):
     world = WorldRenderer(96, 54).sample("clutter_room", "d415_random", 1)
     batch = world_batch(world)
     model = DenoiserNet(4, "filtered")
-    step = _self_supervised(("photometric", "depth", "normal"))
+    step = self_supervised_step(("photometric", "depth", "normal"))
     first = step(model, batch)
     batch.truth = torch.rand_like(batch.truth) * 5
     second = step(model, batch)

@@ -15,11 +15,10 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import yaml
 
 from capture_service.errors import ConfigError
 from capture_service.frames import Intrinsics
-from capture_service.yaml_lines import line_of
+from capture_service.yaml_lines import load_with_lines, where
 
 
 def _rigs_dir() -> Path:
@@ -108,20 +107,10 @@ def load_rig_calibration(path: Path | None = None) -> RigCalibration:
 
 def parse_rig_calibration(text: str, source: str = "<calibration>") -> RigCalibration:
     """Parse a calibration file's text; a problem raises one ConfigError naming its line."""
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        where = f"{source}:{mark.line + 1}" if mark else source
-        raise ConfigError(f"{where}: invalid YAML: {exc.problem or exc}") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{source}: invalid YAML: {exc}") from None
+    data, root = load_with_lines(text, source)
 
     def fail(loc: tuple[int | str, ...], problem: str) -> ConfigError:
-        line = line_of(root, loc)
-        where = f"{source}:{line}" if line else source
-        return ConfigError(f"{where}: {problem}")
+        return ConfigError(f"{where(source, root, loc)}: {problem}")
 
     if not isinstance(data, dict):
         raise fail((), "a rig calibration is a mapping with `rig` and `cameras`")

@@ -2,6 +2,7 @@
 filters. Never imports torch."""
 
 from pathlib import Path
+from typing import Final
 
 
 def _models_dir() -> Path:
@@ -16,3 +17,8 @@ MODELS_DIR = _models_dir()
 # the model that ships with the project: what the service denoises with when a config names
 # none (see its model card beside it)
 SHIPPED_MODEL = MODELS_DIR / "d415_guarded.onnx"
+# what runs the network where neither the config nor the command line says: the same output as
+# onnxruntime, faster on CPUs for the shipped models
+DEFAULT_ENGINE: Final = "openvino"
+# onnxruntime's execution providers that run on a GPU; OpenVINO runs on the CPU here
+GPU_PROVIDERS = ("tensorrt", "cuda")

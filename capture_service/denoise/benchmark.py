@@ -25,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from capture_service.denoise import DEFAULT_ENGINE
 from capture_service.denoise.quality import EvalFrame
 from capture_service.denoise.report import (
     RAW,
@@ -39,6 +40,7 @@ from capture_service.denoise.runtime import Denoiser
 from capture_service.denoise.stage import DepthDenoiser, close_denoiser
 from capture_service.denoise.tuning import DEFAULT_GRIDS, tune_defaults
 from capture_service.errors import UserError
+from capture_service.fileio import write_atomic
 from capture_service.frames import Intrinsics
 from capture_service.recording.device_repository import FILENAME as REPOSITORY
 from capture_service.recording.device_repository import read_repository, repository_intrinsics
@@ -56,7 +58,7 @@ class ModelSpec:
     """A model to evaluate, run as the service would run it."""
 
     path: Path
-    engine: str = "onnxruntime"
+    engine: str = DEFAULT_ENGINE
     precision: str = "fp32"
 
     def load(self) -> Denoiser:
@@ -65,7 +67,8 @@ class ModelSpec:
     @property
     def name(self) -> str:
         suffix = "" if self.precision == "fp32" else f"+{self.precision}"
-        engine = "" if self.engine == "onnxruntime" else f" ({self.engine})"
+        # the engine is named where it is not the one the service runs by default
+        engine = "" if self.engine == DEFAULT_ENGINE else f" ({self.engine})"
         return f"{self.path.stem}{suffix}{engine}"
 
 
@@ -126,7 +129,7 @@ def read_real_frame(path: Path) -> tuple[np.ndarray, Intrinsics]:
     return depth, repository_intrinsics(repository, device, width, height)
 
 
-def _combined(groups: list[dict[str, Any]], name: str) -> dict[str, float]:
+def combined_metrics(groups: list[dict[str, Any]], name: str) -> dict[str, float]:
     """One method's pixel-weighted MAE, RMSE, mean normal angle and flying share over all
     groups."""
     pixels = abs_sum = sq_sum = n_pixels = n_sum = fly = 0.0
@@ -240,7 +243,7 @@ def run(
         "synthetic": synthetic,
         "kinds": kinds,
     }
-    results["overall"] = {m.name: _combined(synthetic, m.name) for m in methods}
+    results["overall"] = {m.name: combined_metrics(synthetic, m.name) for m in methods}
     results["verdicts"] = {m.name: verdict(results, m.name) for m in models}
     # one of each denoiser for the figure (models load in seconds); sequences keep their keys
     shown = {m.name: m.make() for m in methods if m.make is not None}
@@ -301,7 +304,7 @@ def update_card(model: Path, results: dict[str, Any], name: str) -> None:
     card_path = model.with_suffix(".json")
     card = json.loads(card_path.read_text())
     card["metrics"] = json.loads(json.dumps(card_metrics(results, name), default=_plain))
-    card_path.write_text(json.dumps(card, indent=2) + "\n")
+    write_atomic(card_path, (json.dumps(card, indent=2) + "\n").encode())
 
 
 def _plain(obj: Any) -> Any:

@@ -58,7 +58,7 @@ TEST_SEED_BASE = 4_100_000_000
 
 
 @dataclass(frozen=True)
-class View:
+class StaticView:
     """One camera's static view: `frames` noisy captures of one clean depth, and its truth."""
 
     world: str  # family/seed: the unit the bootstrap resamples
@@ -76,12 +76,12 @@ def views(
     noise: Sequence[str] = TEST_NOISE,
     families: Sequence[str] = TEST_FAMILIES,
     frames: int = SEQUENCE_FRAMES,
-) -> list[View]:
+) -> list[StaticView]:
     """The `split` ("tuning" or "test") views: `worlds` worlds of every family under every
     noise setting, `cameras` cameras of each, `frames` captures of each."""
     base = {"tuning": TUNING_SEED_BASE, "test": TEST_SEED_BASE}[split]
     renderer = WorldRenderer()
-    out: list[View] = []
+    out: list[StaticView] = []
     for fi, family in enumerate(families):
         for w in range(worlds):
             seed = base + 1000 * fi + w
@@ -101,7 +101,7 @@ def views(
                             captures[i].append(v.depth)
                             truths[i] = v.truth
                 for i, c in enumerate(clean):
-                    out.append(View(f"{family}/{seed}", family, setting, c.camera, captures[i], truths[i]))  # fmt: skip
+                    out.append(StaticView(f"{family}/{seed}", family, setting, c.camera, captures[i], truths[i]))  # fmt: skip
     return out
 
 
@@ -118,7 +118,7 @@ class Scores:
     ms: list[float] = field(default_factory=list)
 
 
-def score(denoiser: DepthDenoiser, views_: Sequence[View], last_only: bool = False) -> Scores:
+def score(denoiser: DepthDenoiser, views_: Sequence[StaticView], last_only: bool = False) -> Scores:
     """Run `denoiser` over every view's frames in order (the view as its camera key, so
     temporal state never crosses views) and score the last frame by region. `last_only`
     feeds only the last frame (for stateless denoisers during tuning: no flicker then)."""
@@ -260,7 +260,7 @@ def tune_widening(
     name: str,
     make: Callable[[Params], DepthDenoiser],
     axes: Mapping[str, Axis],
-    views_: Sequence[View],
+    views_: Sequence[StaticView],
     rounds: int = 2,
     objective: str = "all",
 ) -> Tuned:

@@ -53,7 +53,7 @@ def _import_openvino() -> Any:
     return openvino
 
 
-def _output_layer_inputs(model: Any) -> list[Any] | None:
+def output_layer_inputs(model: Any) -> list[Any] | None:
     """The two tensors the network's output layer reads: its features and its validity mask.
 
     Walking back from the output, the first convolutions met are the output layer's: the
@@ -111,7 +111,7 @@ def _recent(cache: OrderedDict[K, V], key: K, make: Callable[[], V], keep: int) 
     return value
 
 
-class _Program:
+class OpenVinoProgram:
     """What runs one input shape: one compiled model, or a bf16 head and an fp32 tail."""
 
     def __init__(self, parts: list[Any], label: str) -> None:
@@ -156,7 +156,7 @@ class OpenVinoEngine:
             precision = "fp32"
         self.precision = precision
         self.providers = [f"OpenVINO CPU ({precision})"]  # the bf16 label is settled by _build
-        self._programs: OrderedDict[tuple[int, ...], _Program] = OrderedDict()
+        self._programs: OrderedDict[tuple[int, ...], OpenVinoProgram] = OrderedDict()
         self._lock = threading.Lock()
         self._local = threading.local()
 
@@ -170,7 +170,7 @@ class OpenVinoEngine:
         """`model` cut before its output layer: (head, tail), or None where it cannot be."""
         ov = self._ov
         head_src, tail_src = model.clone(), model.clone()
-        head_cut, tail_cut = _output_layer_inputs(head_src), _output_layer_inputs(tail_src)
+        head_cut, tail_cut = output_layer_inputs(head_src), output_layer_inputs(tail_src)
         if head_cut is None or tail_cut is None:
             return None
         try:
@@ -203,8 +203,8 @@ class OpenVinoEngine:
         manager.run_passes(model)
         return model
 
-    def _program_for(self, shape: tuple[int, ...]) -> _Program:
-        def build() -> _Program:
+    def _program_for(self, shape: tuple[int, ...]) -> OpenVinoProgram:
+        def build() -> OpenVinoProgram:
             program = self._build(self.fixed(shape))
             self.providers = [f"OpenVINO CPU ({program.label})"]
             return program
@@ -212,15 +212,15 @@ class OpenVinoEngine:
         with self._lock:
             return _recent(self._programs, shape, build, self.SHAPES_KEPT)
 
-    def _build(self, model: Any) -> _Program:
+    def _build(self, model: Any) -> OpenVinoProgram:
         if self.precision != "bf16":
-            return _Program([self._compile(model, "fp32")], "fp32")
+            return OpenVinoProgram([self._compile(model, "fp32")], "fp32")
         split = self._split(model)
         if split is None:
             log.warning("the output layer cannot be cut out of this model: all of it runs in bf16")
-            return _Program([self._compile(model, "bf16")], "bf16")
+            return OpenVinoProgram([self._compile(model, "bf16")], "bf16")
         head, tail = split
-        return _Program(
+        return OpenVinoProgram(
             [self._compile(head, "bf16"), self._compile(tail, "fp32")], "bf16, output layer fp32"
         )
 
@@ -236,7 +236,7 @@ class OpenVinoEngine:
         return np.array(self.infer(chain, depth, mask), dtype=np.float32)
 
     def infer(self, chain: list[Any], depth: npt.NDArray[np.float32], mask: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:  # fmt: skip
-        """Run a chain of requests (`_Program.requests`) on one input; the last request's
+        """Run a chain of requests (`OpenVinoProgram.requests`) on one input; the last request's
         output buffer, valid until the chain runs again."""
         # shared: no copies in or out of the requests
         chain[0].infer({"depth": depth, "mask": mask}, share_inputs=True, share_outputs=True)

@@ -17,7 +17,7 @@ from capture_service.sources.realsense.sdk import load_sdk
 
 
 @dataclass
-class _Chain:
+class SdkChain:
     """One camera's filters (the temporal one keeps state) and the device that makes frames."""
 
     shape: tuple[int, int]
@@ -55,10 +55,10 @@ class RealSenseFilterDenoiser:
             f"-temporal{temporal_alpha:g}/{temporal_delta:g}"
         )
         self.providers = ["librealsense"]
-        self._chains: dict[str, _Chain] = {}
+        self._chains: dict[str, SdkChain] = {}
         self._lock = threading.Lock()
 
-    def _make_chain(self, shape: tuple[int, int], depth_scale: float) -> _Chain:
+    def _make_chain(self, shape: tuple[int, int], depth_scale: float) -> SdkChain:
         rs = self._rs
         h, w = shape
         device = rs.software_device()
@@ -84,9 +84,9 @@ class RealSenseFilterDenoiser:
         temporal = rs.temporal_filter()
         temporal.set_option(rs.option.filter_smooth_alpha, a_t)
         temporal.set_option(rs.option.filter_smooth_delta, d_t)
-        return _Chain(shape, depth_scale, sensor, profile, queue, spatial, temporal, device)
+        return SdkChain(shape, depth_scale, sensor, profile, queue, spatial, temporal, device)
 
-    def _chain(self, camera: str, shape: tuple[int, int], depth_scale: float) -> _Chain:
+    def _chain(self, camera: str, shape: tuple[int, int], depth_scale: float) -> SdkChain:
         with self._lock:
             chain = self._chains.get(camera)
             if chain is None or chain.shape != shape or chain.depth_scale != depth_scale:
@@ -129,7 +129,7 @@ class RealSenseFilterDenoiser:
             self._chains.clear()
 
 
-def _stop(chain: _Chain) -> None:
+def _stop(chain: SdkChain) -> None:
     for step in (chain.sensor.stop, chain.sensor.close):
         with contextlib.suppress(RuntimeError):  # already stopped
             step()

@@ -22,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 import onnxruntime as ort
 
+from capture_service.denoise import GPU_PROVIDERS
 from capture_service.errors import ModelError
 from capture_service.frames import check_z16
 from capture_service.priority import lower_this_thread
@@ -171,6 +172,11 @@ class Denoiser:
                 "precision bf16 needs engine openvino (onnxruntime has no bf16 convolutions "
                 "on CPUs); use precision fp32 or engine openvino"
             )
+        gpu = [p for p in providers or [] if p in GPU_PROVIDERS]
+        if gpu and engine == "openvino":
+            raise ModelError(
+                f"providers {', '.join(gpu)} are onnxruntime's: use engine onnxruntime (or auto)"
+            )
         if not path.is_file():
             raise ModelError(f"{path}: model file not found")
         self.card = ModelCard.load(path)
@@ -204,7 +210,6 @@ class Denoiser:
         def fastest() -> _OnnxRuntimeEngine | OpenVinoEngine:
             """Both engines timed on a frame of the warm-up size; the faster one kept. A GPU
             provider or bf16 decides without timing: only one engine has it."""
-            gpu = any(p in ("tensorrt", "cuda") for p in providers or [])
             if gpu or precision == "bf16":
                 return load("onnxruntime" if gpu else "openvino")
             best: tuple[float, float, _OnnxRuntimeEngine | OpenVinoEngine] | None = None

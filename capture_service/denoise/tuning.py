@@ -32,7 +32,7 @@ from capture_service.denoise.quality import (
     Reference,
     prepare_reference,
 )
-from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser, _Chain
+from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser, SdkChain
 from capture_service.denoise.stage import DepthDenoiser, close_denoiser
 from capture_service.frames import check_z16
 
@@ -171,7 +171,7 @@ class RealSenseSpatialTemporalDenoiser(RealSenseFilterDenoiser):
             f"-temporal{temporal_alpha:g}/{temporal_delta:g}/p{persistence}"
         )
 
-    def _make_chain(self, shape: tuple[int, int], depth_scale: float) -> _Chain:
+    def _make_chain(self, shape: tuple[int, int], depth_scale: float) -> SdkChain:
         chain = super()._make_chain(shape, depth_scale)
         option = self._rs.option
         chain.spatial.set_option(option.filter_magnitude, float(self.magnitude))
@@ -194,7 +194,7 @@ class RealSenseSpatialDenoiser(RealSenseFilterDenoiser):
         self.magnitude = magnitude
         self.model_id = f"realsense-spatial{magnitude}x{alpha:g}/{delta:g}"
 
-    def _make_chain(self, shape: tuple[int, int], depth_scale: float) -> _Chain:
+    def _make_chain(self, shape: tuple[int, int], depth_scale: float) -> SdkChain:
         chain = super()._make_chain(shape, depth_scale)
         option = self._rs.option
         chain.spatial.set_option(option.filter_magnitude, float(self.magnitude))
@@ -247,7 +247,7 @@ class RealSenseDisparityChain(RealSenseFilterDenoiser):
             f"-temporal{temporal_alpha:g}/{temporal_delta:g}"
         )
 
-    def _make_chain(self, shape: tuple[int, int], depth_scale: float) -> _Chain:
+    def _make_chain(self, shape: tuple[int, int], depth_scale: float) -> SdkChain:
         chain = super()._make_chain(shape, depth_scale)
         rs, option = self._rs, self._rs.option
         chain.sensor.add_read_only_option(option.stereo_baseline, 1000 * D415_BASELINE_M)

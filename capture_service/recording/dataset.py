@@ -30,6 +30,7 @@ import yaml
 from capture_service.color import DepthToColor
 from capture_service.errors import UserError
 from capture_service.frames import Intrinsics
+from capture_service.multiview import View, WorldSet
 from capture_service.recording.device_repository import FILENAME as REPOSITORY
 from capture_service.recording.device_repository import (
     RepositoryError,
@@ -44,7 +45,6 @@ from capture_service.recording.format import (
     RecordingError,
     RecordingReader,
 )
-from capture_service.sources.mock.worlds import View, WorldSet
 
 F64 = npt.NDArray[np.float64]
 U16 = npt.NDArray[np.uint16]

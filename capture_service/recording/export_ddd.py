@@ -35,6 +35,7 @@ import numpy as np
 import numpy.typing as npt
 
 from capture_service.errors import UserError
+from capture_service.fileio import fsync_dir, write_atomic
 from capture_service.frames import Intrinsics
 from capture_service.recording.dataset import (
     CALIBRATION_DIR,
@@ -54,13 +55,7 @@ from capture_service.recording.device_repository import (
     read_repository,
     repository_matrix,
 )
-from capture_service.recording.format import (
-    _PNG_PARAMS,
-    _fsync_dir,
-    _now_iso,
-    _write_atomic,
-    lock_exclusive,
-)
+from capture_service.recording.format import PNG_PARAMS, lock_exclusive, now_iso
 
 # two encoders and two decoders keep a core each busy; more only queue for the disk
 DEFAULT_WORKERS = 4
@@ -144,12 +139,12 @@ def export_ddd(
             _write_calibration(dest / CALIBRATION_DIR, poses)
             written = _write_sets(source, dest / DATA_PARTIAL, devices, shapes, progress, workers)
             if repository is not None:
-                _write_atomic(repository_path, _json(repository), durable=True)
+                write_atomic(repository_path, _json(repository), durable=True)
                 repository_written = True
-                _fsync_dir(out)
+                fsync_dir(out)
             os.replace(dest / DATA_PARTIAL, dest / DATA)
-            _write_atomic(dest / MANIFEST, _json(_manifest(source, devices, written)), durable=True)
-            _fsync_dir(dest)
+            write_atomic(dest / MANIFEST, _json(_manifest(source, devices, written)), durable=True)
+            fsync_dir(dest)
         except BaseException as exc:
             # everything under dest is this call's: it was created above, exclusively
             shutil.rmtree(dest, ignore_errors=True)
@@ -158,7 +153,7 @@ def export_ddd(
                     if previous is None:
                         repository_path.unlink()
                     else:
-                        _write_atomic(repository_path, previous, durable=True)
+                        write_atomic(repository_path, previous, durable=True)
             if isinstance(exc, OSError):
                 raise ExportError(
                     f"cannot write the export to {dest}: {exc.strerror or exc}; free space or "
@@ -322,7 +317,7 @@ def _write_calibration(folder: Path, poses: dict[str, npt.NDArray[np.float64]]) 
     for device, T in poses.items():
         rows = [*T[:3, :3], T[:3, 3]]
         text = "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in rows)
-        _write_atomic(folder / f"{device}{EXTRINSICS_SUFFIX}", text.encode(), durable=False)
+        write_atomic(folder / f"{device}{EXTRINSICS_SUFFIX}", text.encode(), durable=False)
 
 
 def _write_sets(
@@ -366,11 +361,11 @@ def _write_sets(
             if s.cameras[view.camera].get("truth") is not None:
                 images.append(("truth", view.truth))
             for kind, img in images:
-                ok, buf = cv2.imencode(".png", img, _PNG_PARAMS)
+                ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
                 if not ok:
                     raise ExportError(f"{source.folder}: set {s.set_id}: PNG encoding failed")
                 path = data / f"{set_id}_{devices[view.camera]}_{kind}_.png"
-                _write_atomic(path, buf.tobytes(), durable=False)
+                write_atomic(path, buf.tobytes(), durable=False)
         return set_id, k
 
     n = max(1, workers or min(DEFAULT_WORKERS, os.cpu_count() or 1))
@@ -394,7 +389,7 @@ def _write_sets(
             for f in pending:
                 f.cancel()
             raise
-    _fsync_dir(data)
+    fsync_dir(data)
     return done
 
 
@@ -409,7 +404,7 @@ def _manifest(
         "format": MANIFEST_FORMAT,
         "source": str(source.folder.resolve()),
         "recording_created": source.reader.session.get("created"),
-        "exported": _now_iso(),
+        "exported": now_iso(),
         "cameras": {d: c for c, d in devices.items()},
         "sets_written": len(written),
         "sets_skipped": source.total - len(written),

@@ -36,6 +36,7 @@ else:
     from backports import zstd
 
 from capture_service.errors import UserError
+from capture_service.fileio import TMP_SUFFIX, fsync_dir, write_atomic
 from capture_service.frames import FrameSet
 from capture_service.stats import percentile
 
@@ -50,7 +51,6 @@ SESSION = "session.json"
 CALIBRATION = "calibration.yaml"
 INDEX = "sets.jsonl"
 SEGMENT = "segment.json"
-TMP_SUFFIX = ".tmp"
 
 _SEGMENT_DIR = re.compile(r"seg-(\d+)")
 # the config's KEY_CHUNK: camera names become parts of file names
@@ -59,14 +59,14 @@ _CAMERA_NAME = re.compile(r"[A-Za-z0-9_\-]+")
 # because naming a level alone switches to zlib's default strategy. On a real D415 depth frame
 # 1.8x faster than level 1 alone at the same size (2.9x on noisy IR). IMWRITE_PNG_FILTER is newer than
 # the oldest OpenCV we accept (4.9).
-_PNG_PARAMS = [
+PNG_PARAMS = [
     cv2.IMWRITE_PNG_COMPRESSION,
     1,
     cv2.IMWRITE_PNG_STRATEGY,
     cv2.IMWRITE_PNG_STRATEGY_RLE,
 ]
 if hasattr(cv2, "IMWRITE_PNG_FILTER"):
-    _PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+    PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 # Version 2: zstd level 1 on the raw little-endian pixels. On the mock rig's 640x360 frames, one
 # thread, a set of 4 depth + 4 IR images encodes in 9 ms where the PNG above takes 31 (a third
 # to a fifth of the CPU across runs), depth at 0.23 of the raw size against PNG's 0.28, IR at
@@ -87,36 +87,9 @@ class RecordingError(UserError):
     """A recording folder or file that cannot be read or written as a recording."""
 
 
-def _now_iso() -> str:
+def now_iso() -> str:
     # local time with its UTC offset: what an operator reads, still unambiguous
     return datetime.now().astimezone().isoformat(timespec="milliseconds")
-
-
-def _fsync_dir(path: Path) -> None:
-    """Make the entries (creations, renames) of a folder durable; a no-op where folders can't be opened."""
-    if os.name != "posix":
-        return
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_atomic(path: Path, data: bytes, durable: bool) -> None:
-    """Write `path` under a temporary name and rename it into place: readers see all of it or none."""
-    tmp = path.with_name(path.name + TMP_SUFFIX)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            if durable:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
-        raise
 
 
 def _read_at(fd: int, pos: int, n: int) -> bytes:
@@ -174,7 +147,7 @@ def encode_image(img: npt.NDArray[Any], fmt: str = FORMAT) -> bytes:
     if fmt == FORMAT_V1:
         if img.ndim == 3:  # rgb8: PNG files hold their channels in OpenCV's order
             img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-        ok, buf = cv2.imencode(".png", img, _PNG_PARAMS)
+        ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
         if not ok:
             raise ValueError(f"a {img.dtype} {img.shape} image cannot be PNG-encoded")
         return buf.tobytes()
@@ -185,7 +158,7 @@ def encode_image(img: npt.NDArray[Any], fmt: str = FORMAT) -> bytes:
     return zstd.compress(header.getvalue() + little.tobytes(), ZSTD_LEVEL)
 
 
-def _decode_npy_zst(data: bytes) -> npt.NDArray[Any]:
+def decode_npy_zst(data: bytes) -> npt.NDArray[Any]:
     """The array of a version 2 image file; ValueError saying what is wrong with it."""
     d = zstd.ZstdDecompressor()
     try:
@@ -238,7 +211,7 @@ def read_image(
                 "the file, or skip the set"
             ) from None
         try:
-            img = _decode_npy_zst(data)
+            img = decode_npy_zst(data)
         except ValueError as exc:
             raise RecordingError(
                 f"{path}: not a readable image{where}: {exc}; restore the file, or skip the set"
@@ -371,11 +344,11 @@ class RecordingWriter:
                 f"{self.folder} is not empty and holds no recording ({SESSION} is missing); "
                 "record into a new or empty folder"
             )
-        doc = {"format": self.format, **session, "created": _now_iso()}
-        _write_atomic(self.folder / SESSION, _json_bytes(doc, indent=2), durable=True)
+        doc = {"format": self.format, **session, "created": now_iso()}
+        write_atomic(self.folder / SESSION, _json_bytes(doc, indent=2), durable=True)
         if calibration_yaml is not None:
-            _write_atomic(self.folder / CALIBRATION, calibration_yaml.encode(), durable=True)
-        _fsync_dir(self.folder)
+            write_atomic(self.folder / CALIBRATION, calibration_yaml.encode(), durable=True)
+        fsync_dir(self.folder)
 
     def _lock(self, fd: int) -> None:
         if not lock_exclusive(fd):
@@ -391,16 +364,16 @@ class RecordingWriter:
         n = (numbers[-1] if numbers else 0) + 1
         seg_dir = self.folder / f"seg-{n:04d}"
         seg_dir.mkdir()  # never into an existing folder (the index lock keeps writers apart)
-        doc = {"segment": n, "started": _now_iso(), "session": session}
-        _write_atomic(seg_dir / SEGMENT, _json_bytes(doc, indent=2), durable=True)
+        doc = {"segment": n, "started": now_iso(), "session": session}
+        write_atomic(seg_dir / SEGMENT, _json_bytes(doc, indent=2), durable=True)
         top = self.folder / CALIBRATION
         if calibration_yaml is not None and (
             not top.exists() or top.read_text(encoding="utf-8") != calibration_yaml
         ):
             # a resumed run with another calibration: the first stays, this one is documented
-            _write_atomic(seg_dir / CALIBRATION, calibration_yaml.encode(), durable=True)
-        _fsync_dir(seg_dir)
-        _fsync_dir(self.folder)
+            write_atomic(seg_dir / CALIBRATION, calibration_yaml.encode(), durable=True)
+        fsync_dir(seg_dir)
+        fsync_dir(self.folder)
         return n, seg_dir
 
     @property
@@ -460,7 +433,7 @@ class RecordingWriter:
                         continue
                     data = encoded[(name, kind)]
                     path = self._segment_dir / f"{stem}_{kind}{suffix}"
-                    _write_atomic(path, data, durable=False)
+                    write_atomic(path, data, durable=False)
                     written.append(path)
                     n_bytes += len(data)
                     rel[kind] = f"{seg}/{path.name}"
@@ -525,7 +498,7 @@ class RecordingWriter:
 
     def _sync(self) -> None:
         assert self._fd is not None
-        _fsync_dir(self._segment_dir)
+        fsync_dir(self._segment_dir)
         os.fsync(self._fd)
         self._last_sync = time.monotonic()
 

@@ -17,12 +17,12 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from capture_service.multiview import WorldSet
 from capture_service.sources.mock.worlds import (
     TRAIN_FAMILIES,
     TRAIN_NOISE,
     CleanView,
     WorldRenderer,
-    WorldSet,
 )
 
 TRAIN_SEED_BASE = 1_000_000

@@ -13,6 +13,7 @@ import torch
 
 from capture_service.denoise.runtime import ModelCard, file_sha256
 from capture_service.errors import UserError
+from capture_service.fileio import write_atomic
 from capture_service.training.network import DenoiserNet, count_macs, count_parameters
 
 OPSET = 17
@@ -126,7 +127,7 @@ def export_onnx(
             "seconds": round(time.perf_counter() - started, 2),
         },
     }
-    out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    write_atomic(out.with_suffix(".json"), (json.dumps(card, indent=2) + "\n").encode())
     return card
 
 

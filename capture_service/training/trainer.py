@@ -10,6 +10,7 @@ the last write left off, in this session or the next. Beside it: the curve as JS
 from __future__ import annotations
 
 import functools
+import io
 import itertools
 import json
 import logging
@@ -30,6 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from capture_service.errors import UserError
+from capture_service.fileio import write_atomic
 from capture_service.sources.mock.worlds import VALIDATION_FAMILIES, WorldRenderer
 from capture_service.training.data import Batch, WorldPool, world_batch
 from capture_service.training.export import load_checkpoint
@@ -204,7 +206,7 @@ def loss_weights(mask: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     return 1.0 + RIM_WEIGHT * rim + EDGE_WEIGHT * band
 
 
-def _self_supervised(terms: tuple[str, ...]) -> Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]]:  # fmt: skip
+def self_supervised_step(terms: tuple[str, ...]) -> Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]]:  # fmt: skip
     from capture_service.training.losses import SelfSupervisedLoss
 
     loss = SelfSupervisedLoss(
@@ -219,9 +221,9 @@ def _self_supervised(terms: tuple[str, ...]) -> Callable[[DenoiserNet, Batch], d
 
 
 def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    buffer = io.BytesIO()  # a checkpoint is a few MB: whole in memory, then one atomic write
+    torch.save(obj, buffer)
+    write_atomic(path, buffer.getvalue())
 
 
 def _machine() -> str:
@@ -341,7 +343,9 @@ def train(
         log.info("training on %d recorded sets of %s (cameras %s), photometric term on %s",
                  len(dataset), s.data, ", ".join(dataset.cameras),
                  run["photometric_images"])  # fmt: skip
-        loss_fn: Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]] = _self_supervised(s.terms)
+        loss_fn: Callable[[DenoiserNet, Batch], dict[str, torch.Tensor]] = self_supervised_step(
+            s.terms
+        )
 
         def next_batch() -> Batch:
             i = int(rng.integers(len(dataset)))
@@ -360,7 +364,7 @@ def train(
         worlds = pool = WorldPool(
             rng, width=s.ssl_width, height=s.ssl_height, refresh_every=2, state=saved_pool
         )
-        loss_fn = _self_supervised(s.terms)
+        loss_fn = self_supervised_step(s.terms)
         run["photometric_images"] = "IR"
 
         def next_batch() -> Batch:
@@ -460,7 +464,7 @@ def write_curve(checkpoint: Path, curve: list[dict[str, float]], title: str) -> 
     (training loss, and validation MAE of the model and of raw depth, against steps)."""
     json_path = checkpoint.with_name(checkpoint.stem + ".curve.json")
     png_path = checkpoint.with_name(checkpoint.stem + ".curve.png")
-    json_path.write_text(json.dumps(curve, indent=1) + "\n")
+    write_atomic(json_path, (json.dumps(curve, indent=1) + "\n").encode(), durable=False)
     cv2.imwrite(str(png_path), _plot(curve, title))
     return json_path, png_path
 

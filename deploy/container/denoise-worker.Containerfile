@@ -3,7 +3,7 @@
 #   podman build -f deploy/container/denoise-worker.Containerfile -t capture-denoise .
 #   podman run --rm --network host --device nvidia.com/gpu=all \
 #       -v ./deploy/zenoh:/etc/capture-service/zenoh:ro capture-denoise \
-#       --zenoh-config /etc/capture-service/zenoh/denoise-host.json5 --providers cuda,cpu
+#       --zenoh-config /etc/capture-service/zenoh/denoise-host.json5 --engine onnxruntime --providers cuda,cpu
 #
 # It connects out to the lab's router (no port is published); the shipped model is in the
 # image. For CUDA, install onnxruntime-gpu in place of onnxruntime (ONNXRUNTIME below).

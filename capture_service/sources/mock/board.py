@@ -31,13 +31,11 @@ import numpy.typing as npt
 from capture_service.calibration.charuco import BoardSpec
 from capture_service.frames import Intrinsics
 from capture_service.sources.mock.render import (
-    AMBIENT_IR,
-    EMITTER_RANGE_M,
-    IR_GAIN,
     NO_SURFACE,
+    ir_light,
     projected_dot,
 )
-from capture_service.sources.mock.scene import _TEX, _TEX_SPAN, PROJECTOR_POS
+from capture_service.sources.mock.scene import DOT_TEXTURE_SIZE, DOT_TEXTURE_SPAN, PROJECTOR_POS
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -111,7 +109,7 @@ class MockBoard:
             np.ascontiguousarray(Rb.T @ R_rig_camera), Rb.T @ (origin - cb), Rb.copy(), cb.copy(),
             k.fx, k.fy, k.cx, k.cy, *box, SUPERSAMPLE, spec.width_m, spec.height_m,
             self.margin_m, *_texture(spec), _texels_per_square(spec) / spec.square_m, BACK,
-            dots, PROJECTOR_POS - cb, _TEX / _TEX_SPAN, depth, ir,
+            dots, PROJECTOR_POS - cb, DOT_TEXTURE_SIZE / DOT_TEXTURE_SPAN, depth, ir,
         )  # fmt: skip
 
     def _screen_box(
@@ -205,9 +203,7 @@ def _radiance(
     py = Rb[1, 0] * bx + Rb[1, 1] * by - projector_b[1]
     pz = Rb[2, 0] * bx + Rb[2, 1] * by - projector_b[2]
     dot = projected_dot(dots, dot_scale, px, py, pz)
-    falloff = 1.0 / (1.0 + (dist / EMITTER_RANGE_M) ** 2)
-    light = IR_GAIN * (AMBIENT_IR * (0.4 + 0.6 * cos) + 1.6 * dot * falloff * (0.3 + 0.7 * cos))
-    return min(1.0, albedo * light)
+    return min(1.0, albedo * ir_light(cos, dot, dist))
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")

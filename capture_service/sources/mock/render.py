@@ -13,14 +13,14 @@ import numpy.typing as npt
 
 from capture_service.frames import Intrinsics
 from capture_service.sources.mock.scene import (
-    _TEX,
-    _TEX_SPAN,
+    DOT_TEXTURE_SIZE,
+    DOT_TEXTURE_SPAN,
     PROJECTOR_POS,
     Primitive,
     Scene,
     Sphere,
-    _dot_texture,
     dot_pattern,
+    dot_texture,
 )
 
 F32 = npt.NDArray[np.float32]
@@ -37,6 +37,24 @@ NO_SURFACE = 0  # depth value where a ray hits nothing measurable
 # the dot texture of a projector that is off: every lookup (`projected_dot`) gives 0, and the
 # compiled kernels take it as they take the real one
 NO_DOTS = np.zeros((1, 1), np.float32)
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def emitter_falloff(dist):  # type: ignore[no-untyped-def]
+    """How much of the projector's light reaches a surface `dist` metres from it (1 at the
+    projector, 1/2 at `EMITTER_RANGE_M`); arrays or single values alike."""
+    return 1.0 / (1.0 + (dist / EMITTER_RANGE_M) ** 2)
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy")
+def ir_light(cos, dots, dist):  # type: ignore[no-untyped-def]
+    """The light an IR pixel sees from a surface point of albedo 1: the room's ambient IR and
+    the projector's dots (`dots` in [0, 1], `dist` metres away), both Lambertian in `cos`, the
+    cosine of the incidence angle; arrays or single values alike, so the static room (numpy),
+    the moving shapes and the board (compiled kernels) are lit by one formula."""
+    return IR_GAIN * (
+        AMBIENT_IR * (0.4 + 0.6 * cos) + 1.6 * dots * emitter_falloff(dist) * (0.3 + 0.7 * cos)
+    )
 
 
 class CameraRenderer:
@@ -79,23 +97,19 @@ class CameraRenderer:
     def _shade(self, dist: F32, albedo: F32, cos: F32, dirs: F32) -> F32:
         points = self.origin.astype(np.float32) + dirs * dist[..., None]
         dots = dot_pattern(points) if self.emitter else np.zeros_like(dist)
-        falloff = 1.0 / (1.0 + np.square(dist / EMITTER_RANGE_M))
-        light = IR_GAIN * (
-            AMBIENT_IR * (0.4 + 0.6 * cos) + 1.6 * dots * falloff * (0.3 + 0.7 * cos)
-        )
-        return np.clip(albedo * light, 0.0, 1.0).astype(np.float32)
+        return np.clip(albedo * ir_light(cos, dots, dist), 0.0, 1.0).astype(np.float32)
 
     def render(self, t: float) -> tuple[U16, U8]:
         """Clean depth `(H, W)` in millimetres (0 where nothing) and IR `(H, W)` at time t."""
         depth: U16 = self.static_depth.copy()
         ir = np.array(self.static_ir, dtype=np.uint8)  # a copy
         k = self.intrinsics
-        dots = _dot_texture() if self.emitter else NO_DOTS
+        dots = dot_texture() if self.emitter else NO_DOTS
         if self.board is not None:  # before the moving shapes, which may pass in front of it
             self.board.draw(t, k, self.R, self.origin, depth, ir, dots)
         _draw_shapes(
             self.R, self.origin, k.fx, k.fy, k.cx, k.cy, shape_table(self.scene.primitives(t)),
-            depth, ir[None], dots, PROJECTOR_POS, _TEX / _TEX_SPAN, 0, k.height,
+            depth, ir[None], dots, PROJECTOR_POS, DOT_TEXTURE_SIZE / DOT_TEXTURE_SPAN, 0, k.height,
         )  # fmt: skip
         return depth, ir
 
@@ -152,11 +166,7 @@ class ColorRenderer:
         self.static_depth = to_millimetres(dist / ray_norm)  # (H, W) uint16
         points = self.origin.astype(np.float32) + dirs * dist[..., None]
         dots = dot_pattern(points) if emitter else np.zeros_like(dist)
-        falloff = 1.0 / (1.0 + np.square(dist / EMITTER_RANGE_M))
-        # the same light as `_cast` shades the moving shapes with, the exposure in the albedo
-        light = IR_GAIN * (
-            AMBIENT_IR * (0.4 + 0.6 * cos) + 1.6 * dots * falloff * (0.3 + 0.7 * cos)
-        )  # (H, W)
+        light = ir_light(cos, dots, dist)  # (H, W), the exposure in the albedo
         linear = np.clip(albedo * (gain * light)[..., None], 0.0, 1.0)  # (H, W, 3)
         self.static_rgb = cv2.convertScaleAbs(linear, alpha=255.0)  # (H, W, 3) uint8
         self._lut = (255.0 * (np.arange(256) / 255.0) ** gamma + 0.5).astype(np.uint8)
@@ -167,7 +177,7 @@ class ColorRenderer:
         image: U8 = self.static_rgb.copy()  # (H, W, 3)
         planes = image.transpose(2, 0, 1)  # (3, H, W), a view: the kernels write the image
         k = self.intrinsics
-        dots = _dot_texture() if self.emitter else NO_DOTS
+        dots = dot_texture() if self.emitter else NO_DOTS
         h = k.height
         base = self.static_depth  # what the moving shapes must be nearer than
         if self.board is not None:  # drawn at the frame's start time, in every channel
@@ -184,7 +194,7 @@ class ColorRenderer:
             table = np.concatenate([grey[:, :7], grey[:, 7:8] * self.gain * tints], axis=1)
             _draw_shapes(
                 self.R, self.origin, k.fx, k.fy, k.cx, k.cy, table, depth, planes, dots,
-                PROJECTOR_POS, _TEX / _TEX_SPAN, y0, y1,
+                PROJECTOR_POS, DOT_TEXTURE_SIZE / DOT_TEXTURE_SPAN, y0, y1,
             )  # fmt: skip
         if rng is not None:
             add_read_noise(image, rng)
@@ -436,9 +446,6 @@ def _cast(
             pz = origin[2] + t * dz - projector[2]
             dots = projected_dot(tex, tex_scale, px, py, pz)
             cos = min(1.0, cos_row[i])
-            falloff = 1.0 / (1.0 + (t / EMITTER_RANGE_M) ** 2)
-            light = IR_GAIN * (
-                AMBIENT_IR * (0.4 + 0.6 * cos) + 1.6 * dots * falloff * (0.3 + 0.7 * cos)
-            )
+            light = ir_light(cos, dots, t)
             for c in range(planes.shape[0]):
                 planes[c, y, x] = np.uint8(min(255.0, 255.0 * albedo[c] * light + 0.5))

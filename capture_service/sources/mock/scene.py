@@ -101,21 +101,21 @@ def _hash3(
 # The emitters' dot pattern, modelled as one virtual projector at the frame's centre: a dot is a
 # projector ray, so where it lands depends only on the surface, not on who looks at it.
 PROJECTOR_POS = np.array([0.0, 0.0, 1.3])
-_TEX = 4096  # pattern texels across the projector's field of view
-_TEX_SPAN = 3.6  # tangent-plane extent covered (about ±60 degrees)
+DOT_TEXTURE_SIZE = 4096  # pattern texels across the projector's field of view
+DOT_TEXTURE_SPAN = 3.6  # tangent-plane extent covered (about ±60 degrees)
 _DOT_SPACING = 10  # texels between neighbouring dots (about 2.2 cm at 2.6 m)
 
 
 @functools.cache
-def _dot_texture() -> npt.NDArray[np.float32]:
+def dot_texture() -> npt.NDArray[np.float32]:
     """A (TEX, TEX) image of random Gaussian dots in [0, 1], one per grid cell, half present."""
     rng = np.random.default_rng(0x0D07)
-    n = _TEX // _DOT_SPACING
+    n = DOT_TEXTURE_SIZE // _DOT_SPACING
     grid = np.arange(n) * _DOT_SPACING
     ys, xs = np.meshgrid(grid, grid, indexing="ij")
     jitter = rng.integers(2, _DOT_SPACING - 2, size=(2, n, n))
     keep = rng.random((n, n)) < 0.5
-    impulses = np.zeros((_TEX, _TEX), np.float32)
+    impulses = np.zeros((DOT_TEXTURE_SIZE, DOT_TEXTURE_SIZE), np.float32)
     impulses[(ys + jitter[0])[keep], (xs + jitter[1])[keep]] = 1.0
     dots = cv2.GaussianBlur(impulses, (0, 0), sigmaX=1.4)
     return (dots / dots.max()).astype(np.float32)
@@ -123,13 +123,13 @@ def _dot_texture() -> npt.NDArray[np.float32]:
 
 def dot_pattern(points: F32) -> F32:
     """Projected-dot intensity in [0, 1] at world points `(..., 3)`."""
-    tex = _dot_texture()
+    tex = dot_texture()
     d = points - PROJECTOR_POS.astype(np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv_y = np.float32(_TEX / _TEX_SPAN) / d[..., 1]
-    u = d[..., 0] * inv_y + np.float32(_TEX / 2)
-    v = d[..., 2] * inv_y + np.float32(_TEX / 2)
-    inside = (d[..., 1] > 0) & (u >= 0) & (u < _TEX) & (v >= 0) & (v < _TEX)
+        inv_y = np.float32(DOT_TEXTURE_SIZE / DOT_TEXTURE_SPAN) / d[..., 1]
+    u = d[..., 0] * inv_y + np.float32(DOT_TEXTURE_SIZE / 2)
+    v = d[..., 2] * inv_y + np.float32(DOT_TEXTURE_SIZE / 2)
+    inside = (d[..., 1] > 0) & (u >= 0) & (u < DOT_TEXTURE_SIZE) & (v >= 0) & (v < DOT_TEXTURE_SIZE)
     iu = np.where(inside, u, 0).astype(np.int32)
     iv = np.where(inside, v, 0).astype(np.int32)
     return np.where(inside, tex[iv, iu], 0.0).astype(np.float32)

@@ -29,9 +29,21 @@ import numpy.typing as npt
 
 from capture_service.calibration import RigCalibration, load_rig_calibration
 from capture_service.frames import Intrinsics
+from capture_service.multiview import View, WorldSet
 from capture_service.sources.mock.d415 import PRESETS, D415DepthModel, Preset
-from capture_service.sources.mock.render import IR_GAIN, CameraRenderer, projected_dot
-from capture_service.sources.mock.scene import _TEX, _TEX_SPAN, PROJECTOR_POS, Scene, _dot_texture
+from capture_service.sources.mock.render import (
+    IR_GAIN,
+    CameraRenderer,
+    emitter_falloff,
+    projected_dot,
+)
+from capture_service.sources.mock.scene import (
+    DOT_TEXTURE_SIZE,
+    DOT_TEXTURE_SPAN,
+    PROJECTOR_POS,
+    Scene,
+    dot_texture,
+)
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
@@ -325,28 +337,6 @@ HELD_OUT_NOISE = ("d415_high_accuracy", "d415_rough", "wide_baseline_coarse")
 
 
 @dataclass(frozen=True)
-class View:
-    """One camera's frame of a world: what the sensor reports and what is really there."""
-
-    camera: str
-    depth: U16  # (H, W) z16 millimetres, 0 = invalid
-    ir: U8  # (H, W) left infrared, pixel-aligned with depth
-    truth: U16  # (H, W) clean depth where the sensor could measure at all, millimetres
-    intrinsics: Intrinsics
-    T_rig_camera: F64  # (4, 4) camera-to-rig
-
-
-@dataclass(frozen=True)
-class WorldSet:
-    """Every camera's view of one world at one instant: a synchronised multi-view set."""
-
-    family: str
-    noise: str
-    seed: int
-    views: list[View]
-
-
-@dataclass(frozen=True)
 class CleanView:
     camera: str
     depth: U16  # (H, W) clean millimetres
@@ -390,7 +380,7 @@ class WorldRenderer:
             dots = np.empty((k.height, k.width), np.float32)
             _cast_world(
                 np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), k.fx, k.fy,
-                k.cx, k.cy, table, _dot_texture(), PROJECTOR_POS, _TEX / _TEX_SPAN, depth,
+                k.cx, k.cy, table, dot_texture(), PROJECTOR_POS, DOT_TEXTURE_SIZE / DOT_TEXTURE_SPAN, depth,
                 radiance, dots,
             )  # fmt: skip
             views.append(CleanView(name, depth, radiance, dots, k, T))
@@ -634,6 +624,6 @@ def _cast_world(
             sky = abs(0.3 * w1 + 0.95 * w2) * inv_n
             to_proj = np.sqrt(px * px + py * py + pz * pz)
             cos_proj = abs(px * w0 + py * w1 + pz * w2) * inv_n / max(to_proj, 1e-9)
-            falloff = 1.0 / (1.0 + (to_proj / 2.2) ** 2)  # render.EMITTER_RANGE_M
+            falloff = emitter_falloff(to_proj)
             radiance[y, x] = albedo * (0.5 + 0.5 * sky)
             dots_out[y, x] = albedo * dots * falloff * (0.3 + 0.7 * cos_proj)
