@@ -62,7 +62,7 @@ def one_run(
         config.recorder.codec = codec  # type: ignore[assignment]
     service = CaptureService(config, listen=[f"tcp/127.0.0.1:{free_port()}"])
     service.start()
-    rec = service.recorder
+    rec = service.recording.recorder
     try:
         time.sleep(2.0)  # warm-up: clocks settle, render workers fill
 

@@ -139,21 +139,19 @@ def main() -> None:
             )  # fmt: skip
             t0 = time.monotonic()
             while (now := time.monotonic() - t0) < seconds:
-                status = (client.status("mock", timeout=2.0) or [None])[0]
+                status = (client.health("mock", timeout=2.0) or [None])[0]
                 if status is not None and service.poll() is None:
-                    cams = status["cameras"].values()
-                    p99 = [
-                        c["latency_ms"]["p99"] for c in cams if c["latency_ms"]["p99"] is not None
-                    ]
+                    cams = status.cameras.values()
+                    p99 = [c.latency_ms.p99 for c in cams if c.latency_ms.p99 is not None]
                     samples.append({
                         "t_s": round(now, 1), **_proc(service.pid),
                         "viewer_rss_mb": _proc(viewer.pid)["rss_mb"] if viewer.poll() is None else None,
-                        "fps": float(np.mean([c["fps"] for c in cams])),
+                        "fps": float(np.mean([c.fps for c in cams])),
                         "latency_p99_ms": max(p99) if p99 else None,
-                        "sets_published": status["sets"]["published"], "sets_dropped": status["sets"]["dropped"],
-                        "denoised_sets": status["denoiser"].get("sets_done"),
-                        "recorded_sets": status["recorder"].get("sets_written"),
-                        "recorder_dropped": status["recorder"].get("sets_dropped"),
+                        "sets_published": status.sets.published, "sets_dropped": status.sets.dropped,
+                        "denoised_sets": status.denoiser.sets_done,
+                        "recorded_sets": status.recorder.sets_written,
+                        "recorder_dropped": status.recorder.sets_dropped,
                     })  # fmt: skip
                     print(json.dumps(samples[-1]), flush=True)
                 time.sleep(args.interval)

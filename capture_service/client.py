@@ -26,6 +26,7 @@ from typing import Any
 import zenoh
 
 from capture_service.config import ZenohConfig
+from capture_service.health import ServiceStatus
 from capture_service.queues import DropOldest
 from capture_service.transport.keys import DEFAULT_PREFIX
 from capture_service.transport.session import build_config, client_settings, open_session
@@ -208,7 +209,20 @@ class CaptureClient:
         return answers[0] if answers else None
 
     def status(self, rig: str = "*", timeout: float = 2.0) -> list[dict[str, Any]]:
+        """The status JSON of every rig that answers (`docs/wire-format.md`, "Status")."""
         return self.query(f"{self.prefix}/{rig}/@control/status", timeout)
+
+    def health(self, rig: str = "*", timeout: float = 2.0) -> list[ServiceStatus]:
+        """`status()` typed: one `ServiceStatus` per rig that answers; an answer that is not
+        a status (a service of another major version) is logged and left out."""
+        out = []
+        for answer in self.status(rig, timeout):
+            try:
+                out.append(ServiceStatus.from_wire(answer))
+            except ValueError as exc:
+                name = answer.get("rig") if isinstance(answer, dict) else None
+                log.warning("a status answer of rig %r is not one: %s", name, str(exc).splitlines()[0])  # fmt: skip
+        return out
 
     def alive(self, key: str, timeout: float = 2.0) -> list[str]:
         """The liveliness tokens matching `key` that exist now."""

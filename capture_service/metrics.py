@@ -1,7 +1,7 @@
 """Prometheus metrics of a running service: the status topic's figures, in the text format a
 lab's monitoring scrapes (`--metrics-port`, `metrics:` config).
 
-A collector reads the service's status at each scrape, so nothing is counted twice and no
+A collector reads the service's status (`health.ServiceStatus`) at each scrape, so nothing is counted twice and no
 metric can drift from what the status topic says. The HTTP server is prometheus-client's own,
 bound to loopback unless configured otherwise: the figures say what a lab records and when.
 """
@@ -10,18 +10,26 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, get_args
 
 from prometheus_client import CollectorRegistry, start_http_server
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
 from capture_service.errors import ConfigError
+from capture_service.health import (
+    CameraStatus,
+    DenoiserStatus,
+    RecorderState,
+    RecorderStatus,
+    ServiceStatus,
+    SetsStatus,
+)
 
 log = logging.getLogger(__name__)
 
 PREFIX = "capture"
-_RECORDER_STATES = ("off", "recording", "stopped", "failed", "finished")
+_RECORDER_STATES = get_args(RecorderState)
 
 
 def _ms(value: Any) -> float | None:
@@ -29,19 +37,19 @@ def _ms(value: Any) -> float | None:
 
 
 def _rig_counters(
-    group: str, doc: dict[str, Any], rig: str, rows: tuple[tuple[str, str, str], ...]
+    group: str, section: object, rig: str, rows: tuple[tuple[str, str, str], ...]
 ) -> Iterator[Metric]:
-    """One counter per (status key, metric name, help) row: `capture_<group>_<name>_total`."""
+    """One counter per (status field, metric name, help) row: `capture_<group>_<name>_total`."""
     for key, name, text in rows:
         family = CounterMetricFamily(f"{PREFIX}_{group}_{name}", text, labels=["rig"])
-        family.add_metric([rig], float(doc.get(key, 0)))
+        family.add_metric([rig], float(getattr(section, key, None) or 0))
         yield family
 
 
 class StatusCollector(Collector):
-    """Turns one status dict (the contract's status JSON) into metric families."""
+    """Turns one status (the contract's status JSON, typed) into metric families."""
 
-    def __init__(self, status: Callable[[], dict[str, Any]]) -> None:
+    def __init__(self, status: Callable[[], ServiceStatus]) -> None:
         self._status = status
 
     def collect(self) -> Iterator[Metric]:
@@ -50,24 +58,24 @@ class StatusCollector(Collector):
         except Exception:  # a scrape must never take the service down
             log.exception("metrics: reading the status failed")
             return
-        rig = str(status.get("rig", ""))
+        rig = status.rig
         yield from self._service(status, rig)
-        yield from self._cameras(status.get("cameras", {}), rig)
-        yield from self._sets(status.get("sets", {}), rig)
-        yield from self._denoiser(status.get("denoiser", {}), rig)
-        yield from self._recorder(status.get("recorder", {}), rig)
+        yield from self._cameras(status.cameras, rig)
+        yield from self._sets(status.sets, rig)
+        yield from self._denoiser(status.denoiser, rig)
+        yield from self._recorder(status.recorder, rig)
 
     @staticmethod
-    def _service(status: dict[str, Any], rig: str) -> Iterator[Metric]:
+    def _service(status: ServiceStatus, rig: str) -> Iterator[Metric]:
         info = GaugeMetricFamily(f"{PREFIX}_info", "The service: always 1, its version as a label.", labels=["rig", "version"])  # fmt: skip
-        info.add_metric([rig, str(status.get("version", ""))], 1.0)
+        info.add_metric([rig, status.version], 1.0)
         yield info
         up = GaugeMetricFamily(f"{PREFIX}_uptime_seconds", "Seconds since the service started.", labels=["rig"])  # fmt: skip
-        up.add_metric([rig], float(status.get("uptime_s", 0.0)))
+        up.add_metric([rig], status.uptime_s)
         yield up
 
     @staticmethod
-    def _cameras(cameras: dict[str, Any], rig: str) -> Iterator[Metric]:
+    def _cameras(cameras: dict[str, CameraStatus], rig: str) -> Iterator[Metric]:
         labels = ["rig", "camera"]
         fps = GaugeMetricFamily(f"{PREFIX}_camera_fps", "Frames published per second, per camera.", labels=labels)  # fmt: skip
         connected = GaugeMetricFamily(f"{PREFIX}_camera_connected", "1 while the camera streams.", labels=labels)  # fmt: skip
@@ -105,20 +113,20 @@ class StatusCollector(Collector):
             labels=[*labels, "quantile"],
         )
         for name, cam in cameras.items():
-            color = cam.get("color")
-            if isinstance(color, dict):
+            color = cam.color
+            if color is not None:
                 for key, family in color_counters.items():
-                    family.add_metric([rig, name], float(color.get(key, 0)))
+                    family.add_metric([rig, name], float(getattr(color, key)))
                 for q, key in (("0", "min"), ("0.5", "p50"), ("1", "max")):
-                    value = _ms(color.get("offset_ms", {}).get(key))
+                    value = _ms(getattr(color.offset_ms, key))
                     if value is not None:
                         color_offset.add_metric([rig, name, q], value)
-            fps.add_metric([rig, name], float(cam.get("fps", 0.0)))
-            connected.add_metric([rig, name], 1.0 if cam.get("connected") else 0.0)
+            fps.add_metric([rig, name], cam.fps)
+            connected.add_metric([rig, name], 1.0 if cam.connected else 0.0)
             for key, family in counters.items():
-                family.add_metric([rig, name], float(cam.get(key, 0)))
+                family.add_metric([rig, name], float(getattr(cam, key)))
             for q, key in (("0.5", "p50"), ("0.99", "p99")):
-                value = _ms(cam.get("latency_ms", {}).get(key))
+                value = _ms(getattr(cam.latency_ms, key))
                 if value is not None:
                     latency.add_metric([rig, name, q], value)
         yield fps
@@ -129,9 +137,9 @@ class StatusCollector(Collector):
         yield color_offset
 
     @staticmethod
-    def _sets(sets: dict[str, Any], rig: str) -> Iterator[Metric]:
+    def _sets(sets: SetsStatus, rig: str) -> Iterator[Metric]:
         rate = GaugeMetricFamily(f"{PREFIX}_sets_per_second", "Synchronised sets published per second.", labels=["rig"])  # fmt: skip
-        rate.add_metric([rig], float(sets.get("rate", 0.0)))
+        rate.add_metric([rig], sets.rate)
         yield rate
         yield from _rig_counters("sets", sets, rig, (
             ("published", "published", "Synchronised sets published."),
@@ -144,18 +152,18 @@ class StatusCollector(Collector):
             "Spread of a set's aligned capture times over recent sets (quantile 0.5, and 1 = max).",
             labels=["rig", "quantile"],
         )
-        for q, key in (("0.5", "skew_ms_p50"), ("1", "skew_ms_max")):
-            value = _ms(sets.get(key))
+        for q, value_ms in (("0.5", sets.skew_ms_p50), ("1", sets.skew_ms_max)):
+            value = _ms(value_ms)
             if value is not None:
                 skew.add_metric([rig, q], value)
         yield skew
 
     @staticmethod
-    def _denoiser(den: dict[str, Any], rig: str) -> Iterator[Metric]:
+    def _denoiser(den: DenoiserStatus, rig: str) -> Iterator[Metric]:
         enabled = GaugeMetricFamily(f"{PREFIX}_denoiser_enabled", "1 when the service denoises.", labels=["rig"])  # fmt: skip
-        enabled.add_metric([rig], 1.0 if den.get("enabled") else 0.0)
+        enabled.add_metric([rig], 1.0 if den.enabled else 0.0)
         yield enabled
-        if not den.get("enabled"):
+        if not den.enabled:
             return
         yield from _rig_counters("denoiser", den, rig, (
             ("sets_done", "sets_denoised", "Sets denoised."),
@@ -168,15 +176,15 @@ class StatusCollector(Collector):
             "Inference time of one set, by quantile.",
             labels=["rig", "quantile"],
         )
-        value = _ms(den.get("latency_ms_p50"))
+        value = _ms(den.latency_ms_p50)
         if value is not None:
             latency.add_metric([rig, "0.5"], value)
         yield latency
 
     @staticmethod
-    def _recorder(rec: dict[str, Any], rig: str) -> Iterator[Metric]:
+    def _recorder(rec: RecorderStatus, rig: str) -> Iterator[Metric]:
         state = GaugeMetricFamily(f"{PREFIX}_recorder_state", "1 for the recorder's state.", labels=["rig", "state"])  # fmt: skip
-        current = rec.get("state", "off")
+        current = rec.state
         for name in _RECORDER_STATES:
             state.add_metric([rig, name], 1.0 if name == current else 0.0)
         yield state
@@ -185,16 +193,16 @@ class StatusCollector(Collector):
             ("sets_dropped", "sets_dropped", "Sets dropped because the disk fell behind."),
             ("bytes", "written_bytes", "Bytes written to the recording."),
         ))  # fmt: skip
-        if rec.get("free_bytes") is not None:
+        if rec.free_bytes is not None:
             free = GaugeMetricFamily(f"{PREFIX}_recorder_disk_free_bytes", "Free space where the recording goes.", labels=["rig"])  # fmt: skip
-            free.add_metric([rig], float(rec["free_bytes"]))
+            free.add_metric([rig], float(rec.free_bytes))
             yield free
 
 
 class MetricsServer:
     """prometheus-client's HTTP server on `bind:port` (port 0: a free one, see `.port`)."""
 
-    def __init__(self, status: Callable[[], dict[str, Any]], port: int, bind: str = "127.0.0.1") -> None:  # fmt: skip
+    def __init__(self, status: Callable[[], ServiceStatus], port: int, bind: str = "127.0.0.1") -> None:  # fmt: skip
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(StatusCollector(status))
         try:

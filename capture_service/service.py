@@ -1,12 +1,17 @@
-"""The daemon: wires sources, the sync assembler and the publishers; threads, stats, shutdown."""
+"""The daemon: wires sources, the sync assembler, the publishers and the stages; starts them
+as one (a failed start undoes what it opened), runs the dispatch thread, shuts down.
+
+What it counts and reports lives in `health.py`; recording control in
+`recording/controller.py`."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,11 +23,11 @@ from capture_service.denoise.factory import build_denoiser
 from capture_service.denoise.stage import DenoiseStage
 from capture_service.errors import ConfigError
 from capture_service.frames import CameraInfo, Frame, FrameSet
+from capture_service.health import RigHealth, Ros2Status, ServiceStatus
 from capture_service.queues import DropOldest
-from capture_service.recording.recorder import Recorder, queue_length
+from capture_service.recording.controller import RecordingController
 from capture_service.sources import CameraReader, create_sources
 from capture_service.sources.base import CameraState
-from capture_service.stats import percentile
 from capture_service.sync import SyncAssembler, SyncMonitor
 from capture_service.systemd import Notifier
 from capture_service.transport.keys import Keys
@@ -44,18 +49,6 @@ from capture_service.transport.wire import (
 from capture_service.viewer.sink import SinkSpec, spec_from_config
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class _CameraMetrics:
-    published: int = 0
-    last_published: int = 0  # at the previous rate sample
-    fps: float = 0.0
-    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
-    rejected: int = 0  # frames a source handed over in a shape the camera does not have
-    color_published: int = 0  # the RGB camera's images published
-    color_unpaired: int = 0  # depth frames published without one (none near enough in time)
-    color_offset_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
 
 
 @dataclass
@@ -89,25 +82,16 @@ class CaptureService:
         self._closing = False  # set once readers are stopped: the dispatcher drains and exits
         self._wake = threading.Condition()
         self._queue: DropOldest[FrameSet | _Late] = DropOldest(config.sync.queue_sets)
-        self._sets_dropped = 0
-        self._sets_published = 0
-        self._sets_last = 0
-        self._set_rate = 0.0
-        self._skew_ms: deque[float] = deque(maxlen=300)
-        self._metrics = {c.name: _CameraMetrics() for c in config.cameras}
+        self.health = RigHealth(config.rig, config.cameras)
         self._camera_configs = {c.name: c for c in config.cameras}
-        self._started_ns = 0
         self._threads: list[threading.Thread] = []
         self.readers: list[CameraReader] = []
         self.session: Any = None
         self.publisher: RigPublisher | None = None
         self.denoise: DenoiseStage | None = None
-        self.recorder: Recorder | None = None
-        self._recorder_error: str | None = None
-        self._recorder_folder: Path = config.recorder.directory
-        self._recorder_lock = threading.Lock()  # remote start/stop against each other and close
-        self._recording_until: float | None = None  # monotonic end of a timed remote recording
-        self._infos: list[CameraInfo] = []
+        self.recording = RecordingController(
+            config, running=lambda: not self._stop.is_set() and self.publisher is not None
+        )
         self.metrics: Any = None  # a metrics.MetricsServer with metrics.port set
         # a denoise.supervisor.WorkerSupervisor with denoiser.isolation process
         self.denoise_supervisor: Any = None
@@ -138,6 +122,8 @@ class CaptureService:
     # --- life cycle ------------------------------------------------------------------------
 
     def start(self) -> None:
+        """Open every part and start the threads; a part that fails closes those opened
+        before it (in reverse order) and the error goes to the caller."""
         check_listen_ports(self._zenoh_conf)
         sources = create_sources(self.config, self._devices)
         cam = self.config.cameras[0]
@@ -145,78 +131,47 @@ class CaptureService:
         isolated = dcfg.enabled and dcfg.isolation == "process"
         worker_endpoint = self._worker_endpoint() if isolated else None
         denoiser = None if isolated else build_denoiser(dcfg, (cam.height, cam.width))
-        if self.rerun_spec.mode != "none":
-            self._start_viewer(sources, denoised=denoiser is not None or isolated)
-        for warning in exposure_warnings(self._zenoh_conf):
-            log.warning("zenoh: %s", warning)
-        try:
-            self.session = open_session(self._zenoh_conf)
-        except BaseException:
-            self._close_viewer()
-            raise
-        try:
+        with contextlib.ExitStack() as undo:
+            if self.rerun_spec.mode != "none":
+                self._start_viewer(sources, denoised=denoiser is not None or isolated)
+                undo.callback(self._close_viewer)
+            for warning in exposure_warnings(self._zenoh_conf):
+                log.warning("zenoh: %s", warning)
+            self.session = session = open_session(self._zenoh_conf)
+            undo.callback(session.close)
             infos = [self._initial_info(s) for s in sources]
             self.publisher = RigPublisher(
-                self.session,
+                session,
                 self.keys,
                 infos,
                 congestion=self.config.zenoh.congestion_control,
                 truth=self.config.mock.truth,
                 denoised=denoiser is not None,
-                status_provider=self.status,
+                status_provider=lambda: self.status().to_wire(),
                 config_provider=lambda: dump_config(self.config),
-                record_control=(self.remote_start, self.remote_stop),
+                record_control=(self.recording.remote_start, self.recording.remote_stop),
                 shm_pool_bytes=self._shm_pool_bytes(),
             )
-        except BaseException:
-            self.session.close()
-            self._close_viewer()
-            raise
-        if self.config.ros2.enabled:
-            from capture_service.transport.ros2 import Ros2Publisher
+            undo.callback(self._closer("publisher"))
+            if self.config.ros2.enabled:
+                self._start_ros2(infos, denoised=denoiser is not None or isolated)
+                undo.callback(self._closer("ros2"))
+            if worker_endpoint is not None:
+                self._start_worker(worker_endpoint)
+                undo.callback(self._closer("denoise_supervisor"))
+                undo.callback(self._close_worker_output)
+            if denoiser is not None:
+                self.denoise = DenoiseStage(denoiser, self._publish_denoised, workers=dcfg.workers)
+                undo.callback(self._closer("denoise"))
+            self.recording.open(infos)
+            undo.callback(self.recording.close)
+            if (port := self.config.metrics.port) is not None:
+                from capture_service.metrics import MetricsServer
 
-            r = self.config.ros2
-            try:
-                self.ros2 = Ros2Publisher(
-                    self.session, self.config.rig, infos, domain_id=r.domain_id,
-                    denoised=denoiser is not None or isolated, topics=set(r.topics),
-                    shm=self.publisher.shm,
-                )  # fmt: skip
-            except ValueError as exc:  # camera names that collide as ROS names
-                self._undo_start()
-                raise ConfigError(f"ros2: {exc}") from None
-        if worker_endpoint is not None:
-            from capture_service.denoise.supervisor import WorkerSupervisor, worker_command
-
-            argv = worker_command(dcfg, worker_endpoint, self.keys.prefix, self.keys.rig)
-            self.denoise_supervisor = WorkerSupervisor(argv)
-            if self.viewer is not None or self.ros2 is not None:
-                # the in-thread stage hands the viewer and ROS 2 its frames; the worker's come
-                # over Zenoh
-                self._worker_output = self.session.declare_subscriber(
-                    self.keys.depth("*", "denoised"), self._on_worker_denoised
-                )
-        if denoiser is not None:
-            self.denoise = DenoiseStage(
-                denoiser, self._publish_denoised, workers=self.config.denoiser.workers
-            )
-        self._infos = infos
-        if self.config.recorder.enabled:
-            try:
-                self.recorder = self._start_recorder(self.config.recorder.directory)
-            except OSError as exc:  # the service publishes on without recording
-                folder = self.config.recorder.directory
-                self._recorder_error = f"cannot record to {folder}: {exc.strerror or exc}"
-                log.error("recording stopped: %s; publishing goes on", self._recorder_error)
-        if self.config.metrics.port is not None:
-            from capture_service.metrics import MetricsServer
-
-            try:
-                self.metrics = MetricsServer(self.status, self.config.metrics.port, self.config.metrics.bind)  # fmt: skip
-            except BaseException:
-                self._undo_start()
-                raise
-        self._started_ns = time.monotonic_ns()
+                self.metrics = MetricsServer(self.status, port, self.config.metrics.bind)
+                undo.callback(self._closer("metrics"))
+            undo.pop_all()  # every part is open: they stay so until close()
+        self.health.start()
         self.readers = [CameraReader(s, self._on_frame, self._on_state) for s in sources]
         dispatcher = threading.Thread(target=self._dispatch, name="dispatch", daemon=True)
         self._threads = [dispatcher]
@@ -234,6 +189,42 @@ class CaptureService:
             self.keys.rig,
             endpoints,
         )
+
+    def _closer(self, attr: str) -> Callable[[], None]:
+        """Undo for one part of start(): close it and forget it, so close() skips it."""
+
+        def close() -> None:
+            part = getattr(self, attr)
+            setattr(self, attr, None)
+            if part is not None:
+                part.close()
+
+        return close
+
+    def _start_ros2(self, infos: list[CameraInfo], denoised: bool) -> None:
+        from capture_service.transport.ros2 import Ros2Publisher
+
+        r = self.config.ros2
+        assert self.publisher is not None
+        try:
+            self.ros2 = Ros2Publisher(
+                self.session, self.config.rig, infos, domain_id=r.domain_id, denoised=denoised,
+                topics=set(r.topics), shm=self.publisher.shm,
+            )  # fmt: skip
+        except ValueError as exc:  # camera names that collide as ROS names
+            raise ConfigError(f"ros2: {exc}") from None
+
+    def _start_worker(self, endpoint: str) -> None:
+        """The denoise worker as a supervised child process that joins the service at
+        `endpoint`; the viewer and ROS 2 get its frames over Zenoh."""
+        from capture_service.denoise.supervisor import WorkerSupervisor, worker_command
+
+        argv = worker_command(self.config.denoiser, endpoint, self.keys.prefix, self.keys.rig)
+        self.denoise_supervisor = WorkerSupervisor(argv)
+        if self.viewer is not None or self.ros2 is not None:
+            self._worker_output = self.session.declare_subscriber(
+                self.keys.depth("*", "denoised"), self._on_worker_denoised
+            )
 
     def _start_viewer(self, sources: list[Any], denoised: bool) -> None:
         # imported here: rerun loads only when a viewer is asked for
@@ -266,16 +257,6 @@ class CaptureService:
         """Block until `stop()` (or a signal) or until `duration_s` has passed."""
         self._stop.wait(duration_s)
 
-    def _undo_start(self) -> None:
-        """What start() opened before a later step failed (nothing runs yet)."""
-        self._close_worker_output()
-        for part in (self.ros2, self.denoise_supervisor, self.denoise, self.recorder, self.publisher):  # fmt: skip
-            if part is not None:
-                part.close()
-        self.ros2 = self.denoise_supervisor = self.denoise = self.recorder = self.publisher = None
-        self.session.close()
-        self._close_viewer()
-
     def stop(self) -> None:
         """Ask the service to stop; `close()` does the work. Signal-handler safe."""
         self._stop.set()
@@ -299,9 +280,7 @@ class CaptureService:
         if self.denoise_supervisor is not None:
             self.denoise_supervisor.close()
         self._close_worker_output()
-        with self._recorder_lock:
-            if self.recorder is not None:
-                self.recorder.close()
+        self.recording.close()
         viewer = self.viewer
         self._close_viewer()
         # the logger's final counters (after its queue was drained), for callers and benchmarks
@@ -318,15 +297,15 @@ class CaptureService:
         if self.session is not None and not self.session.is_closed():
             self.session.close()
         self.systemd.close()
-        if not self._started_ns:
+        if not self.health.started_ns:
             return  # start() failed before anything ran: nothing to report
         log.info(
             "stopped: %d sets published (%d complete, %d partial), %d dropped; frames %s",
-            self._sets_published,
+            self.health.sets_published,
             self.assembler.stats.complete,
             self.assembler.stats.partial,
-            self._sets_dropped,
-            " ".join(f"{name}={m.published}" for name, m in self._metrics.items()),
+            self.health.sets_dropped,
+            " ".join(f"{name}={m.published}" for name, m in self.health.cameras.items()),
         )
 
     def __enter__(self) -> CaptureService:
@@ -335,62 +314,6 @@ class CaptureService:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    def _recorder_status(self) -> dict[str, Any]:
-        recorder = self.recorder
-        if recorder is not None:
-            return recorder.status()
-        if self._recorder_error is not None:
-            folder = str(self._recorder_folder)
-            return {"state": "failed", "folder": folder, "error": self._recorder_error}
-        return {"state": "off"}
-
-    # --- remote recording control (@control/record/start, record/stop) ----------------------
-
-    def start_recording(
-        self,
-        folder: Path,
-        duration_s: float | None = None,
-        every: int | None = None,
-        max_gb: float | None = None,
-    ) -> dict[str, Any]:
-        """Start recording into `folder` (resumed when it holds a recording); the recorder's
-        status. Raises ControlError when refused: already recording, or the folder unusable."""
-        from capture_service.recording.control import ControlError
-        from capture_service.recording.format import RecordingError
-
-        with self._recorder_lock:
-            if self._stop.is_set() or self.publisher is None:
-                raise ControlError("the service is not running")
-            current = self.recorder
-            if current is not None and current.state == "recording":
-                raise ControlError(f"already recording to {current.folder}; stop that first")
-            if current is not None:
-                current.close()  # a recording that stopped by itself: its files are closed
-            try:
-                Path(folder).mkdir(parents=True, exist_ok=True)
-                recorder = self._start_recorder(Path(folder), every=every, max_gb=max_gb)
-            except RecordingError as exc:
-                raise ControlError(str(exc)) from None
-            except OSError as exc:
-                raise ControlError(f"cannot record to {folder}: {exc.strerror or exc}") from None
-            self.recorder, self._recorder_error = recorder, None
-            self._recorder_folder = Path(folder)
-            self._recording_until = None if duration_s is None else time.monotonic() + duration_s
-            return recorder.status()
-
-    def stop_recording(self) -> dict[str, Any]:
-        """Stop recording (what is queued is written first); the final status. Raises
-        ControlError when nothing is being recorded."""
-        from capture_service.recording.control import ControlError
-
-        with self._recorder_lock:
-            recorder = self.recorder
-            if recorder is None or recorder.state != "recording":
-                raise ControlError("not recording")
-            recorder.close()
-            self._recording_until = None
-            return recorder.status()
 
     def _shm_pool_bytes(self) -> int | None:
         """The publishers' shared-memory pool: none when the effective Zenoh config turns
@@ -424,96 +347,22 @@ class CaptureService:
             "router)"
         )
 
-    def _end_timed_recording(self) -> None:
-        from capture_service.recording.control import ControlError
-
-        try:
-            status = self.stop_recording()
-            log.info("recording %s: its duration is over (%d sets)", status["folder"], status["sets_written"])  # fmt: skip
-        except ControlError:
-            pass  # stopped meanwhile
-
-    def remote_start(self, payload: bytes) -> dict[str, Any]:
-        """`@control/record/start`: JSON request in, JSON reply out; refusals change nothing."""
-        from capture_service.recording.control import ControlError, parse_start, resolve_folder
-
-        try:
-            request = parse_start(payload)
-            roots = self.config.recorder.allowed_roots or [self.config.recorder.directory]
-            folder = resolve_folder(request.path, roots)
-            status = self.start_recording(folder, request.duration_s, request.every, request.max_gb)
-        except ControlError as exc:
-            log.warning("refused a remote recording start: %s", exc)
-            return {"ok": False, "error": str(exc)}
-        log.info("recording to %s, started remotely", folder)
-        return {"ok": True, "folder": str(folder), "recorder": status}
-
-    def remote_stop(self, payload: bytes) -> dict[str, Any]:
-        """`@control/record/stop`: stops the recording; the reply has its final counters."""
-        from capture_service.recording.control import ControlError
-
-        try:
-            status = self.stop_recording()
-        except ControlError as exc:
-            return {"ok": False, "error": str(exc)}
-        return {"ok": True, "folder": status["folder"], "recorder": status}
-
-    def _start_recorder(
-        self, folder: Path, every: int | None = None, max_gb: float | None = None
-    ) -> Recorder:
-        from capture_service.calibration import builtin_calibration_text
-
-        rec = self.config.recorder
-        infos = self._infos
-        calibration = self.config.calibration
-        session = {
-            "rig": self.config.rig,
-            "software": f"capture-service {__version__}",
-            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "cameras": {i.name: i.to_json() for i in infos},
-            "config": dump_config(self.config),
-        }
-        text = (
-            calibration.read_text(encoding="utf-8") if calibration else builtin_calibration_text()
-        )
-        every = every or rec.every
-        # the queue holds queue_s seconds of the sets the recorder is offered
-        cams = self.config.cameras
-        sets_per_s = max((c.fps for c in cams), default=30) / every
-        # the clean depth is part of the output only when asked for (--truth; a replay of a
-        # recording that holds it): the mock's frames always carry it, for the live error
-        truth = self.config.mock.truth
-        set_bytes = sum(
-            c.width * c.height * (3 + 2 * truth + 2 * c.color.ir_rgb)
-            + 3
-            * c.color.rgb
-            * (c.width * c.height if c.color.align else c.color.width * c.color.height)
-            for c in cams
-        )
-        queue_sets = queue_length(rec.queue_s, sets_per_s, set_bytes, rec.queue_sets)
-        return Recorder(
-            folder, session, text, every=every, allow_partial=rec.allow_partial,
-            queue_sets=queue_sets, min_free_gb=rec.min_free_gb, max_gb=max_gb or rec.max_gb,
-            max_write_mb_s=rec.max_write_mb_s, codec=rec.codec, record_truth=truth,
-        )  # fmt: skip
-
     # --- data path -------------------------------------------------------------------------
 
     def _enqueue(self, item: FrameSet | _Late) -> None:
         # called from reader threads: never block
         with self._wake:
             if self._queue.push(item):
-                self._sets_dropped += 1
+                self.health.sets_dropped += 1
             self._wake.notify()
 
     def _on_frame(self, frame: Frame) -> None:
         # reader threads: all of it is short and never blocks
         problem = self._frame_problem(frame)
         if problem is not None:
-            m = self._metrics[frame.camera]
-            m.rejected += 1
-            if m.rejected == 1 or m.rejected % 1000 == 0:
-                log.error("%s: frame %d rejected (%d so far): %s", frame.camera, frame.frame_number, m.rejected, problem)  # fmt: skip
+            rejected = self.health.frame_rejected(frame.camera)
+            if rejected == 1 or rejected % 1000 == 0:
+                log.error("%s: frame %d rejected (%d so far): %s", frame.camera, frame.frame_number, rejected, problem)  # fmt: skip
             return
         self.sync_monitor.observe(frame)
         self.assembler.push(frame)
@@ -583,22 +432,18 @@ class CaptureService:
                     log.exception("publishing failed")
             now = time.monotonic()
             if now - last_rate >= 1.0:
-                self._update_rates(now - last_rate)
+                self.health.update_rates(now - last_rate)
                 last_rate = now
             if now >= next_status:
                 next_status = now + self.config.status_interval_s
                 self._check_sync()
                 status = self.status()
                 if self.publisher is not None:
-                    self.publisher.publish_status(status)
+                    self.publisher.publish_status(status.to_wire())
                 viewer = self.viewer
                 if viewer is not None:
                     viewer.submit_stats(status)
-            until = self._recording_until
-            if until is not None and now >= until:
-                self._recording_until = None
-                # closing waits for the disk: never in the dispatcher
-                threading.Thread(target=self._end_timed_recording, name="record-stop", daemon=True).start()  # fmt: skip
+            self.recording.poll(now)
             if watchdog_s is not None and now >= next_watchdog:
                 next_watchdog = now + watchdog_s / 3
                 self.systemd.notify("WATCHDOG=1")
@@ -617,26 +462,15 @@ class CaptureService:
         else:
             frames, set_id, t_sync = list(item.frames.values()), item.set_id, item.t_sync_ns
         for frame in frames:
-            t_pub = pub.publish_frame(frame, set_id, t_sync)
-            m = self._metrics[frame.camera]
-            m.published += 1
-            m.latency_ms.append((t_pub - frame.t_host_ns) / 1e6)
-            if frame.color is not None:
-                m.color_published += 1
-                m.color_offset_ms.append(frame.color.offset_ns / 1e6)
-            elif self._camera_configs[frame.camera].color.rgb:
-                m.color_unpaired += 1
+            self.health.frame_published(frame, pub.publish_frame(frame, set_id, t_sync))
         if self.ros2 is not None:  # after the native topics: never delays them
             for frame in frames:
                 self._to_ros2(self.ros2.publish_frame, frame, t_sync)
         if isinstance(item, FrameSet):
             pub.publish_frameset(item)
-            self._sets_published += 1
-            self._skew_ms.append(item.skew_ns / 1e6)
+            self.health.set_published(item)
             # the recorder before the best-effort stages: its writer wakes first
-            recorder = self.recorder  # read once: a remote stop may replace it
-            if recorder is not None:
-                recorder.submit(item)
+            self.recording.submit(item)
             if self.denoise is not None:
                 self.denoise.submit(item)
             viewer = self.viewer
@@ -672,7 +506,7 @@ class CaptureService:
             if meta["stream"] != "depth" or meta["stage"] != "denoised":
                 raise WireFormatError(f"a {meta['stage']} {meta['stream']} image on a denoised depth key")  # fmt: skip
             camera = str(meta["camera"])
-            if camera not in self._metrics:
+            if camera not in self._camera_configs:
                 raise WireFormatError(f"camera {camera!r:.40} is not one of the rig's")
             depth = decode_image(sample.payload.to_bytes(), meta)
             set_id, t_sync_ns, scale = int(meta["set"]), int(meta["t_sync_ns"]), float(meta["depth_scale"])  # fmt: skip
@@ -703,109 +537,25 @@ class CaptureService:
             if self._ros2_errors == 1:
                 log.exception("ros2: publishing failed (logged once; counted in the status)")
 
-    def _update_rates(self, dt: float) -> None:
-        for m in self._metrics.values():
-            m.fps = (m.published - m.last_published) / dt
-            m.last_published = m.published
-        self._set_rate = (self._sets_published - self._sets_last) / dt
-        self._sets_last = self._sets_published
-
     # --- health ----------------------------------------------------------------------------
 
-    def status(self) -> dict[str, Any]:
+    def status(self) -> ServiceStatus:
+        """The rig's health now (the status topic's JSON is its `to_wire()`)."""
         sync = self.assembler.stats
-        cameras = {}
-        for reader in self.readers:
-            name = reader.source.name
-            m = self._metrics[name]
-            s = sync.cameras[name]
-            cameras[name] = {
-                "state": reader.state,
-                "connected": reader.state == "streaming",
-                "fps": round(m.fps, 2),
-                "published": m.published,
-                "dropped": s.dropped,
-                "late": s.late,
-                "missing_from_sets": s.missing,
-                "restarts": s.restarts,
-                "reconnects": reader.reconnects,
-                "rejected": m.rejected,
-                "latency_ms": {
-                    "p50": percentile(m.latency_ms, 50),
-                    "p99": percentile(m.latency_ms, 99),
-                },
-                "ir_format": "rgb8" if self._camera_configs[name].color.ir_rgb else "y8",
-            }
-            if self._camera_configs[name].color.rgb:
-                cameras[name]["color"] = self._color_status(m)
-        return {
-            "v": 1,
-            "rig": self.config.rig,
-            "version": __version__,
-            "t_ns": time.time_ns(),
-            "uptime_s": round((time.monotonic_ns() - self._started_ns) / 1e9, 3),
-            "cameras": cameras,
-            "sets": {
-                "rate": round(self._set_rate, 2),
-                "published": self._sets_published,
-                "complete": sync.complete,
-                "partial": sync.partial,
-                "dropped": self._sets_dropped,
-                "skew_ms_p50": percentile(self._skew_ms, 50),
-                "skew_ms_max": max(self._skew_ms) if self._skew_ms else None,
-            },
-            "sync": self._sync_report,
-            "denoiser": self._denoiser_status(),
-            "ros2": {"enabled": self.ros2 is not None, "errors": self._ros2_errors},
-            "recorder": self._recorder_status(),
-            "viewer": viewer.status() if (viewer := self.viewer) is not None else {"mode": "none"},
+        cameras = {
+            r.source.name: self.health.camera_status(r.source.name, r.state, r.reconnects, sync)
+            for r in self.readers
         }
-
-    @staticmethod
-    def _color_status(m: _CameraMetrics) -> dict[str, Any]:
-        """The RGB camera's frames: how many, and how far from their depth frames in time
-        (colour minus depth, over the last 300): it is not triggered by the rig's sync, so
-        the offset is its own phase, drifting with its clock."""
-        offsets = list(m.color_offset_ms)
-        return {
-            "published": m.color_published,
-            "unpaired": m.color_unpaired,
-            "genlocked": False,
-            "offset_ms": {
-                "p50": percentile(offsets, 50),
-                "min": min(offsets) if offsets else None,
-                "max": max(offsets) if offsets else None,
-            },
-        }
+        viewer = self.viewer  # read once: close() may clear it from another thread
+        return self.health.status(
+            cameras,
+            sync,
+            self._sync_report,
+            denoiser=self._denoiser_status(),
+            ros2=Ros2Status(enabled=self.ros2 is not None, errors=self._ros2_errors),
+            recorder=self.recording.status(),
+            viewer=viewer.status() if viewer is not None else {"mode": "none"},
+        )
 
     def stats_line(self) -> str:
-        cams = " | ".join(
-            f"{r.source.name} {self._metrics[r.source.name].fps:4.1f} fps"
-            + ("" if r.state == "streaming" else f" ({r.state})")
-            for r in self.readers
-        )
-        lat = [v for m in self._metrics.values() for v in m.latency_ms]
-        p50, p99 = percentile(lat, 50), percentile(lat, 99)
-        sync = self.assembler.stats
-        lat_txt = f"{p50:.1f}/{p99:.1f} ms" if p50 is not None and p99 is not None else "-"
-        line = (
-            f"{cams} | sets {self._set_rate:4.1f}/s partial {sync.partial} dropped {self._sets_dropped}"
-            f" | publish latency p50/p99 {lat_txt}"
-        )
-        if self.viewer is not None:
-            v = self.viewer.counters
-            line += f" | viewer logged {v.logged} sets, dropped {v.dropped}"
-        r = self.recorder
-        if r is not None:
-            line += f" | recorded {r.written} sets, dropped {r.dropped}"
-            if r.state != "recording":
-                line += f" ({r.state})"
-        if self.denoise is not None:
-            d = self.denoise.status()
-            err = d["error_vs_truth"]
-            assert isinstance(err, dict)
-            raw, den = err["raw"]["mae_mm"], err["denoised"]["mae_mm"]
-            line += f" | denoised {d['sets_done']} sets, skipped {d['skipped']}"
-            if raw is not None:
-                line += f", MAE vs truth raw {raw:.1f} mm -> denoised {den:.1f} mm"
-        return line
+        return self.health.stats_line(self.status())

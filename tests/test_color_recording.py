@@ -37,7 +37,9 @@ def _record(folder: Path, codec: str, sets: int = 12) -> None:
     config.recorder.enabled, config.recorder.directory = True, folder
     config.recorder.codec = codec  # type: ignore[assignment]
     with CaptureService(config, listen=[endpoint(free_port())]) as service:
-        assert wait_until(lambda: service.status()["recorder"].get("sets_written", 0) >= sets, 90)
+        assert wait_until(
+            lambda: service.status().to_wire()["recorder"].get("sets_written", 0) >= sets, 90
+        )
 
 
 @pytest.fixture(scope="module", params=["zstd", "png"])
@@ -80,7 +82,7 @@ def test_replay_gives_back_the_same_colour_and_its_timing(recording: Path, tmp_p
     service.start()
     try:
         assert wait_until(lambda: all(r.state == "finished" for r in service.readers), 90)
-        status = service.status()
+        status = service.status().to_wire()
     finally:
         service.close()
     assert status["cameras"]["cam0"]["color"]["published"] >= 12

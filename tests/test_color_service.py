@@ -159,10 +159,13 @@ def test_colour_in_a_config_is_published_counted_and_scraped():
             msg = stream.get(timeout=0.2)
             if isinstance(msg, ImageMessage):
                 got.setdefault(msg.meta["camera"], msg)
-            return len(got) >= 2 and service.status()["cameras"]["cam0"]["color"]["published"] > 30
+            return (
+                len(got) >= 2
+                and service.status().to_wire()["cameras"]["cam0"]["color"]["published"] > 30
+            )
 
         assert wait_until(ready, 40)
-        status = service.status()
+        status = service.status().to_wire()
         metrics = urllib.request.urlopen(f"http://127.0.0.1:{service.metrics.port}/metrics", timeout=5).read().decode()  # fmt: skip
     assert sorted(got) == ["cam0", "cam1"]  # cam2 has no colour
     assert got["cam0"].rgb.shape == (720, 1280, 3) and got["cam0"].meta["aligned"] is False

@@ -4,6 +4,7 @@ client's parser, the figures agree with the status topic's."""
 from __future__ import annotations
 
 import socket
+import threading
 import time
 import urllib.request
 
@@ -38,18 +39,18 @@ def test_metrics_are_the_status_figures_in_prometheus_form(tmp_path):
     with CaptureService(config, listen=[endpoint(free_port())]) as service:
         assert service.metrics.bind == "127.0.0.1"
         assert service.metrics._server.server_address[0] == "127.0.0.1"  # loopback only
-        assert wait_until(lambda: service.status()["sets"]["published"] > 30, 60)
+        assert wait_until(lambda: service.status().to_wire()["sets"]["published"] > 30, 60)
         first = _scrape(config.metrics.port)
-        status = service.status()
+        status = service.status().to_wire()
         t_first = time.monotonic()
         time.sleep(1.5)
-        fps_before = service.status()["cameras"]["cam0"]["fps"]
+        fps_before = service.status().to_wire()["cameras"]["cam0"]["fps"]
         second = _scrape(config.metrics.port)
-        fps_after = service.status()["cameras"]["cam0"]["fps"]
+        fps_after = service.status().to_wire()["cameras"]["cam0"]["fps"]
         window_s = time.monotonic() - t_first
-        counted = service.status()["cameras"]["cam0"]["published"] - status["cameras"]["cam0"]["published"]  # fmt: skip
-        service.start_recording(tmp_path / "rec" / "a")
-        assert wait_until(lambda: service.status()["recorder"]["sets_written"] > 2, 30)
+        counted = service.status().to_wire()["cameras"]["cam0"]["published"] - status["cameras"]["cam0"]["published"]  # fmt: skip
+        service.recording.start(tmp_path / "rec" / "a")
+        assert wait_until(lambda: service.status().to_wire()["recorder"]["sets_written"] > 2, 30)
         third = _scrape(config.metrics.port)
     cam0 = (("camera", "cam0"), ("rig", "mock"))
     published = first["capture_camera_frames_published_total"][cam0]
@@ -89,3 +90,33 @@ def test_a_busy_metrics_port_is_one_clear_message():
         ):
             service.start()
         service.close()
+
+
+def test_a_failed_start_closes_what_it_opened_and_leaves_the_port_free(tmp_path):
+    """The metrics server opens last: when it fails, the recorder, the denoise workers, the
+    publishers and the session opened before it are all closed again, and a service started
+    at once on the same port runs."""
+    before = {t for t in threading.enumerate()}
+    port = free_port()
+    config = default_mock_config()
+    config.recorder.enabled = True
+    config.recorder.directory = tmp_path / "rec"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        config.metrics.port = taken.getsockname()[1]
+        service = CaptureService(config, listen=[endpoint(port)])
+        with pytest.raises(ConfigError, match="metrics: cannot listen"):
+            service.start()
+    recorder = service.recording.recorder
+    assert recorder is not None and recorder.state == "finished"  # it was open, and is closed
+    assert service.publisher is None and service.denoise is None
+    assert service.session.is_closed()
+    left = [t.name for t in threading.enumerate() if t not in before and t.is_alive()]
+    assert left == [], left
+    service.close()  # after a failed start: nothing left to close, and no error
+    config.metrics.port = None
+    config.recorder.enabled = False
+    config.denoiser.enabled = False
+    with CaptureService(config, listen=[endpoint(port)]) as again:
+        assert wait_until(lambda: again.status().sets.published > 5, 60)

@@ -131,8 +131,8 @@ def test_the_service_reports_how_far_the_rgb_camera_is_from_the_sync(colour_fake
                 msg = stream.get(timeout=0.5)
                 if isinstance(msg, ImageMessage):
                     got.append(msg)
-            assert wait_until(lambda: service.status()["cameras"]["cam1"]["color"]["published"] > 20, 10)  # fmt: skip
-            status = service.status()
+            assert wait_until(lambda: service.status().to_wire()["cameras"]["cam1"]["color"]["published"] > 20, 10)  # fmt: skip
+            status = service.status().to_wire()
         finally:
             rig.close()
             service.close()

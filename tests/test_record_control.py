@@ -49,7 +49,7 @@ def test_a_recording_started_and_stopped_remotely(service):
         assert reply["ok"], reply
         assert reply["folder"] == str((root / "lab1").resolve())
         assert reply["recorder"]["state"] == "recording"
-        assert wait_until(lambda: svc.status()["recorder"]["sets_written"] >= 6, 30)
+        assert wait_until(lambda: svc.status().to_wire()["recorder"]["sets_written"] >= 6, 30)
         again = client.start_recording("mock", "lab2")
         assert not again["ok"] and "already recording to" in again["error"]
         assert not (root / "lab2").exists()
@@ -60,7 +60,7 @@ def test_a_recording_started_and_stopped_remotely(service):
     sets = list(RecordingReader(root / "lab1").sets())
     assert len(sets) == stopped["recorder"]["sets_written"]
     assert all(s.set_id % 2 == 0 and sorted(s.cameras) == CAMERAS for s in sets)
-    assert svc.status()["recorder"]["state"] == "finished"
+    assert svc.status().to_wire()["recorder"]["state"] == "finished"
 
 
 def test_a_timed_recording_stops_by_itself(service):
@@ -68,8 +68,8 @@ def test_a_timed_recording_stops_by_itself(service):
     with CaptureClient(connect=[ep]) as client:
         reply = client.start_recording("mock", str(root / "timed"), duration_s=1.0)
         assert reply["ok"], reply
-        assert wait_until(lambda: svc.status()["recorder"]["state"] == "finished", 20)
-    assert svc.status()["recorder"]["sets_written"] > 0
+        assert wait_until(lambda: svc.status().to_wire()["recorder"]["state"] == "finished", 20)
+    assert svc.status().to_wire()["recorder"]["sets_written"] > 0
 
 
 @pytest.mark.parametrize(
@@ -90,15 +90,15 @@ def test_a_timed_recording_stops_by_itself(service):
 )
 def test_a_bad_request_gets_an_error_reply_and_changes_nothing(service, payload: bytes, error: str):  # fmt: skip
     svc, ep, root = service
-    before = svc.status()
+    before = svc.status().to_wire()
     with CaptureClient(connect=[ep]) as client:
         reply = _request(client, "start", payload)
         assert reply == {"ok": False, "error": reply["error"]} and error in reply["error"], reply
-    after = svc.status()
+    after = svc.status().to_wire()
     assert after["recorder"]["state"] == before["recorder"]["state"]
     assert not (root.parent / "escape").exists() and not Path("/etc/evil").exists()
     assert after["sets"]["published"] > before["sets"]["published"] or wait_until(
-        lambda: svc.status()["sets"]["published"] > before["sets"]["published"], 5
+        lambda: svc.status().to_wire()["sets"]["published"] > before["sets"]["published"], 5
     )  # still publishing
 
 
@@ -114,7 +114,7 @@ def test_record_start_and_stop_from_the_command_line(service):
     started = cli("start", "cli-run", "--every", "3")
     assert started.returncode == 0, started.stderr
     assert f"recording to {(root / 'cli-run').resolve()}" in started.stdout
-    assert wait_until(lambda: svc.status()["recorder"]["sets_written"] >= 2, 30)
+    assert wait_until(lambda: svc.status().to_wire()["recorder"]["sets_written"] >= 2, 30)
     refused = cli("start", "other")
     lines = refused.stderr.strip().splitlines()
     assert refused.returncode == 2 and len(lines) == 1 and "already recording" in lines[0]

@@ -72,7 +72,7 @@ class Rig:
             mp.setattr(Recorder, "submit", submit)
             service.start()
             try:
-                rec = service.recorder
+                rec = service.recording.recorder
                 assert rec is not None
                 self.queue_sets, self.codec = rec.queue_sets, rec.codec
                 self.record_truth = rec._writer.record_truth

@@ -37,7 +37,9 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     service = CaptureService(config, listen=[endpoint(free_port())])
     service.start()
     try:
-        assert wait_until(lambda: service.status()["recorder"].get("sets_written", 0) >= 40, 90)
+        assert wait_until(
+            lambda: service.status().to_wire()["recorder"].get("sets_written", 0) >= 40, 90
+        )
     finally:
         service.close()
     return folder

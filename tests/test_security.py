@@ -504,12 +504,14 @@ def test_the_service_behind_the_router_serves_each_identity_what_it_may(router: 
             assert [s["rig"] for s in viewer.status("*", timeout=5)] == ["mock"]
             refused = viewer.start_recording("mock", "by-viewer", timeout=2)
             assert not refused["ok"] and "no service answered" in refused["error"]
-        assert service.status()["recorder"]["state"] == "off"
+        assert service.status().to_wire()["recorder"]["state"] == "off"
         with CaptureClient(connect=hub, zenoh_config=DEPLOY / "operator.json5") as operator:
             assert [s["rig"] for s in operator.status(timeout=5)] == ["mock"]
             started = operator.start_recording("mock", "by-operator", timeout=10)
             assert started["ok"], started
-            assert wait_until(lambda: service.status()["recorder"]["sets_written"] > 0, 30)
+            assert wait_until(
+                lambda: service.status().to_wire()["recorder"]["sets_written"] > 0, 30
+            )
             assert operator.stop_recording("mock")["ok"]
     finally:
         service.close()

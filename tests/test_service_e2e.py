@@ -16,6 +16,7 @@ from conftest import endpoint, free_port, wait_until
 from capture_service.client import CaptureClient, ImageMessage, JsonMessage
 from capture_service.config import default_mock_config
 from capture_service.denoise import SHIPPED_MODEL
+from capture_service.health import ServiceStatus
 from capture_service.sources.mock.rig import MockRig
 
 pytestmark = pytest.mark.slow
@@ -146,6 +147,8 @@ def test_subscriber_receives_every_raw_frame_intact(service_process):
     assert skews[len(skews) // 2] < 1_000_000  # median under 1 ms
     statuses = [m.data for m in collector.json if m.key == "capture/mock/status"]
     assert len(statuses) >= 6
+    # the typed model reads every status the service sent, and gives back the same JSON
+    assert all(ServiceStatus.from_wire(s).to_wire() == s for s in statuses)
     first, last = statuses[1], statuses[-2]
     for cam in ("cam0", "cam1", "cam2", "cam3"):
         assert last["cameras"][cam]["connected"] is True and last["cameras"][cam]["fps"] > 0

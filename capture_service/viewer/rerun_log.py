@@ -23,6 +23,7 @@ import numpy.typing as npt
 
 from capture_service.config import ViewerConfig
 from capture_service.frames import Frame, FrameSet
+from capture_service.health import ServiceStatus
 from capture_service.priority import lower_this_thread
 from capture_service.queues import DropOldest
 from capture_service.stats import percentile
@@ -135,7 +136,7 @@ class RigLogger:
         self._cond = threading.Condition()
         self._items: DropOldest[_SetItem | _DenoisedItem] = DropOldest(self.config.queue_sets)
         self._infos_pending: dict[str, dict[str, Any]] = {}
-        self._stats_pending: dict[str, Any] | None = None
+        self._stats_pending: ServiceStatus | None = None
         self._infos: dict[str, dict[str, Any]] = {}  # as logged
         self._rays: dict[str, _Rays] = {}
         self._last_denoised: dict[str, int] = {}
@@ -217,10 +218,10 @@ class RigLogger:
             self._infos_pending[str(info["name"])] = dict(info)
             self._cond.notify()
 
-    def submit_stats(self, status: Mapping[str, Any]) -> None:
-        """The service's status JSON; only the newest waiting one is logged."""
+    def submit_stats(self, status: ServiceStatus) -> None:
+        """The service's status; only the newest waiting one is logged."""
         with self._cond:
-            self._stats_pending = dict(status)
+            self._stats_pending = status
             self._cond.notify()
 
     def _offer(self, item: _SetItem | _DenoisedItem) -> bool:
@@ -499,24 +500,24 @@ class RigLogger:
             rec.log(paths.stat(self.rig, "sync_ms", "skew"), rr.Scalars(item.skew_ms))
         self.counters.logged += 1
 
-    def _log_stats(self, status: dict[str, Any]) -> None:
+    def _log_stats(self, status: ServiceStatus) -> None:
         rr, rec = self._rr, self.recording
         rec.set_time(paths.TIME_SET, sequence=self._last_set)
-        rec.set_time(paths.TIME_CAPTURE, timestamp=np.datetime64(int(status["t_ns"]), "ns"))
+        rec.set_time(paths.TIME_CAPTURE, timestamp=np.datetime64(status.t_ns, "ns"))
 
-        def scalar(plot: str, series: str, value: Any) -> None:
-            if isinstance(value, int | float) and not isinstance(value, bool):
+        def scalar(plot: str, series: str, value: float | None) -> None:
+            if value is not None:
                 rec.log(paths.stat(self.rig, plot, series), rr.Scalars(float(value)))
 
-        for cam, c in status.get("cameras", {}).items():
-            scalar("fps", cam, c.get("fps"))
-            scalar("latency_ms", f"publish/{cam}", (c.get("latency_ms") or {}).get("p50"))
-            scalar("sets", f"frames_dropped/{cam}", c.get("dropped"))
-            scalar("sets", f"missing_from_sets/{cam}", c.get("missing_from_sets"))
-        sets = status.get("sets", {})
-        scalar("fps", "sets", sets.get("rate"))
-        scalar("sets", "partial", sets.get("partial"))
-        scalar("sets", "dropped", sets.get("dropped"))
-        scalar("sync_ms", "skew_p50", sets.get("skew_ms_p50"))
+        for cam, c in status.cameras.items():
+            scalar("fps", cam, c.fps)
+            scalar("latency_ms", f"publish/{cam}", c.latency_ms.p50)
+            scalar("sets", f"frames_dropped/{cam}", c.dropped)
+            scalar("sets", f"missing_from_sets/{cam}", c.missing_from_sets)
+        sets = status.sets
+        scalar("fps", "sets", sets.rate)
+        scalar("sets", "partial", sets.partial)
+        scalar("sets", "dropped", sets.dropped)
+        scalar("sync_ms", "skew_p50", sets.skew_ms_p50)
         scalar("viewer", "logged", self.counters.logged)
         scalar("viewer", "dropped", self.counters.dropped)

@@ -22,6 +22,7 @@ import numpy.typing as npt
 from capture_service.client import CaptureClient, ImageMessage, JsonMessage, Stream
 from capture_service.config import ViewerConfig
 from capture_service.errors import UserError
+from capture_service.health import ServiceStatus
 from capture_service.transport.wire import Rejections
 from capture_service.viewer.rerun_log import CameraFrame, RigLogger
 from capture_service.viewer.sink import SinkSpec
@@ -107,18 +108,6 @@ def check_info(data: Any) -> dict[str, Any]:
     return dict(data)
 
 
-def check_status(data: Any) -> dict[str, Any]:
-    """A status message with what the viewer reads from it; ValueError else."""
-    data = _mapping(data, "a status")
-    _int(data, "t_ns")
-    for cam, c in _mapping(data.get("cameras", {}), "'cameras'").items():
-        c = _mapping(c, f"camera {cam!r:.40}")
-        if "latency_ms" in c and c["latency_ms"] is not None:
-            _mapping(c["latency_ms"], "'latency_ms'")
-    _mapping(data.get("sets", {}), "'sets'")
-    return dict(data)
-
-
 class ZenohRigView:
     """Feeds one rig's Zenoh messages into a RigLogger."""
 
@@ -139,7 +128,7 @@ class ZenohRigView:
                 self._known(info["name"])
                 self.logger.submit_info(info)
             elif key.endswith("/status"):
-                self.logger.submit_stats(check_status(msg.data))
+                self.logger.submit_stats(ServiceStatus.from_wire(msg.data))
             elif key.endswith("/frameset"):
                 set_id, t_sync_ns, data = check_frameset(msg.data)
                 for cam in data["frames"]:
@@ -227,18 +216,18 @@ class ZenohRigView:
                 self.logger.submit_frames(set_id, p.t_sync_ns, frames, skew_ms=skew)
 
 
-def find_rig(client: CaptureClient, rig: str, timeout_s: float) -> dict[str, Any]:
+def find_rig(client: CaptureClient, rig: str, timeout_s: float) -> ServiceStatus:
     """The status of the service to view (the first that answers)."""
     deadline = time.monotonic() + timeout_s
     while True:
-        answers = client.status(rig=rig, timeout=min(2.0, timeout_s))
+        answers = client.health(rig=rig, timeout=min(2.0, timeout_s))
         if answers:
             if len(answers) > 1:
-                names = ", ".join(str(a.get("rig")) for a in answers)
+                names = ", ".join(a.rig for a in answers)
                 log.warning(
                     "several rigs answered (%s); viewing %s (--rig picks one)",
                     names,
-                    answers[0].get("rig"),
+                    answers[0].rig,
                 )
             return answers[0]
         if time.monotonic() >= deadline:
@@ -261,9 +250,9 @@ def view_service(
     """Log a running service to Rerun until `stop` is set or `duration_s` passes."""
     stop = stop or threading.Event()
     status = find_rig(client, rig, timeout_s)
-    rig_name = str(status["rig"])
-    cameras = sorted(status.get("cameras", {}))
-    denoised = bool(status.get("denoiser", {}).get("enabled", False))
+    rig_name = status.rig
+    cameras = sorted(status.cameras)
+    denoised = status.denoiser.enabled
     logger = RigLogger(rig_name, spec, config, cameras=cameras, denoised=denoised)
     view = ZenohRigView(logger, cameras)
     rejections = Rejections(log, "the viewer")

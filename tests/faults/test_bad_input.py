@@ -81,7 +81,7 @@ def test_garbage_and_huge_requests_on_control_keys_change_nothing(tmp_path: Path
     config.recorder.directory = tmp_path / "rec"
     port = free_port()
     with CaptureService(config, listen=[endpoint(port)]) as service, CaptureClient(connect=[endpoint(port)]) as client:  # fmt: skip
-        assert wait_until(lambda: service.status()["sets"]["published"] > 10, 60)
+        assert wait_until(lambda: service.status().to_wire()["sets"]["published"] > 10, 60)
         payloads = [b"", b"\x00" * 64, b"{" * 10_000, json.dumps({"path": "../" * 40}).encode(),
                     np.random.default_rng(1).bytes(1 << 20)]  # fmt: skip
         for name in ("status", "config", "record/start", "record/stop", "record/nothing", "unknown"):  # fmt: skip
@@ -94,9 +94,9 @@ def test_garbage_and_huge_requests_on_control_keys_change_nothing(tmp_path: Path
                             assert doc["ok"] is False and doc["error"]
                         else:
                             assert doc["rig"] == "mock" if name == "status" else "cameras" in doc
-        before = service.status()["sets"]["published"]
+        before = service.status().to_wire()["sets"]["published"]
         time.sleep(1.0)
-        status = service.status()
+        status = service.status().to_wire()
     assert status["sets"]["published"] > before + 20  # still publishing
     assert status["recorder"]["state"] == "off" and not (tmp_path / "rec").exists()
 
@@ -108,7 +108,7 @@ def test_a_frame_of_the_wrong_size_is_rejected_and_counted(tmp_path: Path):
     config.denoiser.enabled = False
     config.recorder.enabled, config.recorder.directory = True, folder
     with CaptureService(config, listen=[endpoint(free_port())]) as service:
-        assert wait_until(lambda: service.status()["recorder"]["sets_written"] >= 12, 60)
+        assert wait_until(lambda: service.status().to_wire()["recorder"]["sets_written"] >= 12, 60)
     sets = list(RecordingReader(folder).sets())
     victim = sets[5]
     small = encode_image(np.zeros((180, 320), np.uint8))  # in the recording's own format
