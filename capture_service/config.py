@@ -241,7 +241,7 @@ class MockRigConfig(_Model):
     def _check_board(self) -> MockRigConfig:
         if self.board is not None:
             # imported here: the board's module loads OpenCV, which most commands never need
-            from capture_service.calibration.charuco import BoardSpec
+            from capture_service.calibration.board import BoardSpec
 
             try:
                 BoardSpec.parse(self.board)

@@ -17,14 +17,9 @@ from capture_service.calibration import (
     builtin_calibration_text,
     load_rig_calibration,
 )
-from capture_service.calibration.charuco import (
-    SPEC_FORM,
-    BoardSpec,
-    BoardSpecError,
-    CalibrationError,
-    calibrate_rig,
-    detect_board,
-)
+from capture_service.calibration.board import SPEC_FORM, BoardSpec, BoardSpecError, CalibrationError
+from capture_service.calibration.charuco import calibrate_rig
+from capture_service.calibration.detect import detect_board
 from capture_service.config import MockRigConfig, default_mock_config
 from capture_service.sources.mock.board import MockBoard
 from capture_service.sources.mock.rig import MockRig

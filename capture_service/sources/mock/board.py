@@ -1,6 +1,6 @@
 """A ChArUco calibration board carried through the mock rig's capture volume (`mock.board`).
 
-The board is a flat printed plate: the pattern (OpenCV's layout, `calibration.charuco`) with a
+The board is a flat printed plate: the pattern (OpenCV's layout, `calibration.board`) with a
 white margin of half a square. It sways through the capture volume, 2.35 m in front of the
 frame where the cameras' optical axes meet (just in front of the person), on slow seeded
 sinusoids of position (±0.35 m across, ±0.2 m in depth and height) and of tilt (yaw ±32°,
@@ -28,7 +28,7 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-from capture_service.calibration.charuco import BoardSpec
+from capture_service.calibration.board import BoardSpec
 from capture_service.frames import Intrinsics
 from capture_service.sources.mock.render import (
     NO_SURFACE,

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from capture_service.calibration import CameraCalibration, load_rig_calibration
-from capture_service.calibration.charuco import BoardSpec
+from capture_service.calibration.board import BoardSpec
 from capture_service.color import DepthToColor
 from capture_service.config import CameraConfig, ServiceConfig
 from capture_service.frames import CameraInfo, ColorFrame, ColorInfo, Frame
