@@ -1,341 +1,60 @@
-"""The rig's depth streams as ROS 2 topics, published the way rmw_zenoh_cpp publishes them.
-
-A ROS 2 node on rmw_zenoh (``RMW_IMPLEMENTATION=rmw_zenoh_cpp``) whose Zenoh router reaches
-the service's session sees these topics as if a ROS 2 camera driver published them: `ros2
-topic list/echo`, rviz and image pipelines work without a bridge. What goes on the wire is
-rmw_zenoh's own format (rmw_zenoh_cpp >= 0.2.4 on Jazzy, Kilted, Rolling >= 0.6.0;
-docs/ros2.md):
-
-- data key ``<domain>/<topic without the leading />/<DDS type name>/<RIHS01 type hash>``;
-- payload: the message in CDR (XCDR1, little-endian) after its 4-byte encapsulation header;
-- attachment: 33 bytes, int64 LE sequence number (per publisher, from 1), int64 LE source
-  timestamp (ns since the epoch), 0x10 (the GID's length), the 16-byte publisher GID;
-- liveliness tokens under ``@ros2_lv`` for the node and for every publisher, with its QoS.
-
-Images are serialised here by hand (a header and the pixels in one copy); camera info and
-TF messages too, as they are small. The tests check every byte against rosbags.
-"""
+"""`Ros2Publisher`: the rig's ROS 2 topics on the service's Zenoh session, with the node's
+and every publisher's liveliness tokens."""
 
 from __future__ import annotations
 
 import itertools
 import logging
-import re
-import struct
 import threading
 import time
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import xxhash
 import zenoh
 import zenoh.ext
 
 from capture_service.frames import CameraInfo, Frame, Intrinsics, check_z16
+from capture_service.transport.ros2.cdr import (
+    CdrWriter,
+    Transform,
+    camera_info_cdr,
+    image_cdr,
+    quaternion,
+    tf_message_cdr,
+)
+from capture_service.transport.ros2.names import (
+    CAMERA_INFO,
+    IMAGE,
+    IMAGE_QOS,
+    INFO_QOS,
+    NODE_NAME,
+    RELIABLE,
+    TF_MESSAGE,
+    TF_STATIC_QOS,
+    TOPIC_COLOR,
+    TOPIC_COLOR_INFO,
+    TOPIC_DENOISED,
+    TOPIC_DEPTH,
+    TOPIC_INFO,
+    TOPIC_IR,
+    TOPIC_TF_STATIC,
+    TOPICS,
+    TRANSIENT_LOCAL,
+    Qos,
+    RosType,
+    attachment,
+    gid_of,
+    node_token,
+    publisher_token,
+    ros_name,
+    topic_keyexpr,
+)
 from capture_service.transport.shm import ShmPayloads
 
 log = logging.getLogger(__name__)
 
-NODE_NAME = "capture_service"
-ADMIN_SPACE = "@ros2_lv"  # rmw_zenoh's liveliness prefix (a hermetic Zenoh namespace)
-
-
-@dataclass(frozen=True)
-class RosType:
-    """A ROS 2 message type as rmw_zenoh names it in keys and tokens."""
-
-    name: str  # sensor_msgs/msg/Image
-    type_hash: str  # RIHS01_<sha256 of the type description>, as rosidl computes it
-
-    @property
-    def dds_name(self) -> str:
-        """sensor_msgs::msg::dds_::Image_ (the name rmw_zenoh puts in keys)."""
-        package, kind, name = self.name.split("/")
-        return f"{package}::{kind}::dds_::{name}_"
-
-
-# The hashes are rosidl's (REP-2016), the same for Humble..Rolling for these types; the
-# tests recompute them with rosbags.
-IMAGE = RosType(
-    "sensor_msgs/msg/Image",
-    "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47",
-)
-CAMERA_INFO = RosType(
-    "sensor_msgs/msg/CameraInfo",
-    "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275",
-)
-TF_MESSAGE = RosType(
-    "tf2_msgs/msg/TFMessage",
-    "RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087",
-)
-
-# rmw's QoS enums (rmw/types.h)
-RELIABLE, BEST_EFFORT = 1, 2
-TRANSIENT_LOCAL, VOLATILE = 1, 2
-KEEP_LAST, KEEP_ALL = 1, 2
-
-
-@dataclass(frozen=True)
-class Qos:
-    """The QoS of a publisher after rmw_zenoh resolved its system defaults; deadline,
-    lifespan and liveliness stay at rmw_zenoh's defaults (infinite, automatic)."""
-
-    reliability: int = RELIABLE
-    durability: int = VOLATILE
-    history: int = KEEP_LAST
-    depth: int = 42  # what rmw_zenoh gives a depth of 0 (SYSTEM_DEFAULT)
-
-    def keyexpr(self) -> str:
-        """rmw_zenoh's qos_to_keyexpr: each field empty where it equals rmw_zenoh's default
-        (reliable, volatile, keep-last 42), so the all-default QoS is ``::,:,:,:,,``."""
-
-        def part(value: int, default: int) -> str:
-            return "" if value == default else str(value)
-
-        return (
-            f"{part(self.reliability, RELIABLE)}:{part(self.durability, VOLATILE)}:"
-            f"{part(self.history, KEEP_LAST)},{part(self.depth, 42)}:,:,:,,"
-        )
-
-
-# realsense-ros's defaults: images SYSTEM_DEFAULT (what rmw_zenoh resolves to reliable,
-# volatile, keep-last 42), camera info DEFAULT (keep-last 10); /tf_static as tf2_ros's
-# StaticBroadcasterQoS (transient local, depth 1), so late joiners get the poses.
-IMAGE_QOS = Qos()
-INFO_QOS = Qos(depth=10)
-TF_STATIC_QOS = Qos(durability=TRANSIENT_LOCAL, depth=1)
-
-# topic kinds, per camera below /<rig>/<camera>/ (realsense-ros's names), and the rig's
-TOPIC_DEPTH = "depth/image_rect_raw"
-TOPIC_DENOISED = "depth/denoised"
-TOPIC_INFO = "depth/camera_info"
-TOPIC_IR = "infra1/image_rect_raw"
-TOPIC_TF_STATIC = "tf_static"
-TOPIC_COLOR = "color/image_raw"  # the RGB camera, as realsense-ros names it (rgb8)
-TOPIC_COLOR_INFO = "color/camera_info"
-TOPICS = frozenset({
-    TOPIC_DEPTH, TOPIC_DENOISED, TOPIC_INFO, TOPIC_IR, TOPIC_TF_STATIC, TOPIC_COLOR,
-    TOPIC_COLOR_INFO,
-})  # fmt: skip
-
-
-# --- names, keys and tokens ------------------------------------------------------------------
-
-_NOT_IN_ROS_NAME = re.compile(r"[^A-Za-z0-9_]")
-
-
-def ros_name(name: str) -> str:
-    """A config name (letters, digits, `_`, `-`) as a ROS name token: `-` becomes `_`, and a
-    name that starts with a digit gets a leading `_` (ROS tokens must not)."""
-    out = _NOT_IN_ROS_NAME.sub("_", name)
-    return f"_{out}" if out[:1].isdigit() else out
-
-
-def mangle(name: str) -> str:
-    """rmw_zenoh's mangle_name: every `/` becomes `%` (a token chunk cannot hold `/`)."""
-    return name.replace("/", "%")
-
-
-def topic_keyexpr(domain_id: int, topic: str, ros_type: RosType) -> str:
-    """The key rmw_zenoh publishes a topic's samples on."""
-    return f"{domain_id}/{topic.strip('/')}/{ros_type.dds_name}/{ros_type.type_hash}"
-
-
-def node_token(
-    domain_id: int, zid: str, node_id: int, namespace: str, node: str, enclave: str = "/"
-) -> str:
-    """``@ros2_lv/<domain>/<zid>/<node id>/<node id>/NN/<enclave>/<namespace>/<node>``."""
-    return (
-        f"{ADMIN_SPACE}/{domain_id}/{zid}/{node_id}/{node_id}/NN/"
-        f"{mangle(enclave)}/{mangle(namespace)}/{mangle(node)}"
-    )
-
-
-def publisher_token(
-    domain_id: int,
-    zid: str,
-    node_id: int,
-    entity_id: int,
-    namespace: str,
-    node: str,
-    topic: str,
-    ros_type: RosType,
-    qos: Qos,
-    enclave: str = "/",
-) -> str:
-    """A publisher's token: the node's chunks, then topic, type, type hash and QoS."""
-    return (
-        f"{ADMIN_SPACE}/{domain_id}/{zid}/{node_id}/{entity_id}/MP/"
-        f"{mangle(enclave)}/{mangle(namespace)}/{mangle(node)}/"
-        f"{mangle(topic)}/{mangle(ros_type.dds_name)}/{mangle(ros_type.type_hash)}/{qos.keyexpr()}"
-    )
-
-
-def gid_of(token: str | bytes) -> bytes:
-    """An entity's GID as rmw_zenoh derives it: XXH3-128 (seed 0) of its liveliness token, the
-    low 64 bits then the high 64 bits, little-endian (rmw_zenoh copies the hash's `low64` and
-    `high64` in that order on a little-endian host). Graph queries (`ros2 topic info -v`)
-    show this GID, and the attachment carries the same.
-
-    `xxh3_128_intdigest` is `high64 << 64 | low64`, so its 16 little-endian bytes are that;
-    `xxh3_128_digest` would be the canonical, big-endian form (high64 first), reversed."""
-    data = token.encode() if isinstance(token, str) else token
-    return xxhash.xxh3_128_intdigest(data).to_bytes(16, "little")
-
-
-_ATTACHMENT = struct.Struct("<qqB")
-
-
-def attachment(sequence_number: int, source_timestamp_ns: int, gid: bytes) -> bytes:
-    """rmw_zenoh's AttachmentData as zenoh-ext serialises it: two int64 and a 16-byte array
-    (a sequence, so with its LEB128 length, one byte 0x10, in front)."""
-    return _ATTACHMENT.pack(sequence_number, source_timestamp_ns, len(gid)) + gid
-
-
-# --- CDR -------------------------------------------------------------------------------------
-
-CDR_LE = b"\x00\x01\x00\x00"  # encapsulation: CDR, little-endian, no options
-
-
-class _Cdr:
-    """A little-endian XCDR1 writer: every primitive aligned to its size, counted from the
-    end of the encapsulation header (what Fast-CDR and rosbags do)."""
-
-    def __init__(self) -> None:
-        self.buf = bytearray(CDR_LE)
-
-    def _align(self, n: int) -> None:
-        pad = -(len(self.buf) - 4) % n
-        if pad:
-            self.buf += b"\x00" * pad
-
-    def u8(self, v: int) -> None:
-        self.buf.append(v)
-
-    def u32(self, v: int) -> None:
-        self._align(4)
-        self.buf += struct.pack("<I", v)
-
-    def i32(self, v: int) -> None:
-        self._align(4)
-        self.buf += struct.pack("<i", v)
-
-    def f64s(self, values: Iterable[float]) -> None:
-        vals = [float(v) for v in values]
-        if vals:
-            self._align(8)
-            self.buf += struct.pack(f"<{len(vals)}d", *vals)
-
-    def string(self, s: str) -> None:
-        raw = s.encode()
-        self.u32(len(raw) + 1)
-        self.buf += raw + b"\x00"
-
-    def header(self, stamp_ns: int, frame_id: str) -> None:
-        """std_msgs/Header: builtin_interfaces/Time (int32 sec, uint32 nanosec), frame_id."""
-        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
-        self.i32(sec)
-        self.u32(nanosec)
-        self.string(frame_id)
-
-
-def image_cdr(stamp_ns: int, frame_id: str, image: npt.NDArray[Any], encoding: str) -> bytes:
-    """sensor_msgs/msg/Image for a (H, W) uint16 (16UC1) or uint8 (mono8) image, or a
-    (H, W, 3) uint8 one (rgb8), with its encapsulation header. The pixels are copied once, straight into the message."""
-    pixels = np.ascontiguousarray(image, dtype=image.dtype.newbyteorder("<"))
-    height, width = pixels.shape[:2]
-    cdr = _Cdr()
-    cdr.header(stamp_ns, frame_id)
-    cdr.u32(height)
-    cdr.u32(width)
-    cdr.string(encoding)
-    cdr.u8(0)  # is_bigendian
-    cdr.u32(pixels.nbytes // height if height else 0)  # step: a row, no padding
-    cdr.u32(pixels.nbytes)  # data: uint8[], its length then the bytes
-    return b"".join((cdr.buf, pixels.data))
-
-
-def distortion(intrinsics: Intrinsics) -> tuple[str, list[float]]:
-    """The ROS distortion model and D for librealsense's model, as realsense-ros maps them:
-    Kannala-Brandt to `equidistant` (4 coefficients), every other model to `plumb_bob`
-    (k1, k2, p1, p2, k3: librealsense's Brown-Conrady order)."""
-    coeffs = [float(c) for c in intrinsics.coeffs]
-    if intrinsics.model == "kannala_brandt4":
-        return "equidistant", (coeffs + [0.0] * 4)[:4]
-    return "plumb_bob", (coeffs + [0.0] * 5)[:5]
-
-
-def camera_info_cdr(stamp_ns: int, frame_id: str, intrinsics: Intrinsics) -> bytes:
-    """sensor_msgs/msg/CameraInfo of a rectified stream (depth and IR of a D415 are):
-    K from fx, fy, cx, cy; R identity; P = [K | 0]; no binning, no ROI."""
-    k = intrinsics
-    model, d = distortion(k)
-    cdr = _Cdr()
-    cdr.header(stamp_ns, frame_id)
-    cdr.u32(k.height)
-    cdr.u32(k.width)
-    cdr.string(model)
-    cdr.u32(len(d))
-    cdr.f64s(d)
-    cdr.f64s([k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0])  # K
-    cdr.f64s([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])  # R
-    cdr.f64s([k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0])  # P
-    cdr.u32(0)  # binning_x
-    cdr.u32(0)  # binning_y
-    for _ in range(4):  # roi: x_offset, y_offset, height, width
-        cdr.u32(0)
-    cdr.u8(0)  # roi.do_rectify
-    return bytes(cdr.buf)
-
-
-@dataclass(frozen=True)
-class Transform:
-    """One geometry_msgs/TransformStamped: the pose of `child` in `parent`."""
-
-    parent: str
-    child: str
-    translation: tuple[float, float, float]
-    rotation: tuple[float, float, float, float]  # x, y, z, w
-
-
-def quaternion(rotation: npt.NDArray[np.float64]) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a 3x3 rotation matrix, w >= 0 (Shepperd's method: stable near 180°)."""
-    m = np.asarray(rotation, dtype=np.float64)
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    if trace > 0:
-        s = 2.0 * np.sqrt(trace + 1.0)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
-    arr = np.array(q) / np.linalg.norm(q)
-    if arr[3] < 0:
-        arr = -arr
-    return (float(arr[0]), float(arr[1]), float(arr[2]), float(arr[3]))
-
-
-def tf_message_cdr(stamp_ns: int, transforms: list[Transform]) -> bytes:
-    """tf2_msgs/msg/TFMessage: every transform with the same stamp."""
-    cdr = _Cdr()
-    cdr.u32(len(transforms))
-    for t in transforms:
-        cdr.header(stamp_ns, t.parent)
-        cdr.string(t.child)
-        cdr.f64s(t.translation)
-        cdr.f64s(t.rotation)
-    return bytes(cdr.buf)
-
-
-# --- publishing ------------------------------------------------------------------------------
 
 # rmw_zenoh numbers a context's nodes and entities from one counter; one per session here,
 # so two publishers on one session never share an id
@@ -607,7 +326,7 @@ class Ros2Publisher:
 
     @staticmethod
     def _header_bytes(stamp_ns: int, frame_id: str) -> bytes:
-        cdr = _Cdr()
+        cdr = CdrWriter()
         cdr.header(stamp_ns, frame_id)
         return bytes(cdr.buf)
 
