@@ -1,6 +1,6 @@
 """Synchronised multi-view sets as the denoiser's training and evaluation read them.
 
-Both their sources build them: the procedural worlds of the mock rig (`sources/mock/worlds.py`)
+Both their sources build them: the procedural worlds of the mock rig (`sources/mock/worlds/`)
 and recorded or exported sets on disk (`recording/dataset.py`).
 """
 
