@@ -6,7 +6,7 @@ import contextlib
 import os
 from pathlib import Path
 
-__all__ = ["TMP_SUFFIX", "fsync_dir", "write_atomic"]
+__all__ = ["TMP_SUFFIX", "check_writable", "fsync_dir", "write_atomic"]
 
 TMP_SUFFIX = ".tmp"  # a file being written; never a finished one
 
@@ -44,3 +44,13 @@ def write_atomic(path: Path, data: bytes, durable: bool = True) -> None:
         raise
     if durable:
         fsync_dir(path.parent)
+
+
+def check_writable(folder: Path) -> None:
+    """Create `folder` if need be and write and remove a probe file in it: OSError (with the
+    system's reason) where files cannot be written there, before any work depends on it."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    probe = folder / ".write-test"
+    probe.write_bytes(b"")
+    probe.unlink()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from typing import Any
@@ -48,6 +49,19 @@ CONNECT_WAIT_S = 30.0
 # Zenoh logs each refused handshake as an error, every retry again; the worker says it once
 # in its own words (RUST_LOG=warn shows Zenoh's lines)
 _RETRY_LOG_FILTER = "error,zenoh_transport::unicast::establishment::open=off"
+
+
+def stop_with_parent(pid: int, stopped: threading.Event) -> None:
+    """Set `stopped` once the process `pid` is no longer this one's parent: a worker the
+    service supervises must not outlive it (even a `kill -9` of it)."""
+
+    def watch() -> None:
+        while not stopped.wait(1.0):
+            if os.getppid() != pid:
+                log.info("the service (pid %d) is gone; stopping", pid)
+                stopped.set()
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def open_when_reachable(
