@@ -8,6 +8,8 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from capture_service.shapes import check_shape
+
 SyncRole = Literal["master", "slave", "none"]
 Backend = Literal["mock", "realsense", "realsense-playback", "replay"]
 
@@ -198,6 +200,6 @@ class FrameSet:
 
 
 def check_z16(depth: npt.NDArray[Any]) -> None:
-    """Raise ValueError unless `depth` is a (H, W) uint16 depth image (what denoisers take)."""
-    if depth.dtype != np.uint16 or depth.ndim != 2:
-        raise ValueError(f"depth must be a (H, W) uint16 image, got {depth.dtype} {depth.shape}")
+    """Raise ValueError (a ShapeError) unless `depth` is a (H, W) uint16 depth image (what
+    denoisers take)."""
+    check_shape("depth", depth, "H W", dtype=np.uint16)

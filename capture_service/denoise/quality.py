@@ -24,6 +24,7 @@ import numpy.typing as npt
 
 from capture_service.frames import Intrinsics, check_z16
 from capture_service.recording.device_repository import parse_repository, repository_intrinsics
+from capture_service.shapes import check_shape
 
 log = logging.getLogger(__name__)
 
@@ -151,10 +152,8 @@ class Reference:
 
 def prepare_reference(raw_mm: U16, truth_mm: U16, k: IntrinsicsLike) -> Reference:
     """The per-frame part of the metrics (masks, edge band, the truth's normals)."""
-    check_z16(raw_mm)
-    check_z16(truth_mm)
-    if raw_mm.shape != truth_mm.shape:
-        raise ValueError(f"raw {raw_mm.shape} and truth {truth_mm.shape} differ in shape")
+    sizes = check_shape("raw", raw_mm, "H W", dtype=np.uint16)
+    check_shape("truth", truth_mm, "H W", sizes, dtype=np.uint16)
     edges = depth_edges(truth_mm)
     size = 2 * EDGE_BAND_PX + 1
     band = cv2.dilate(edges.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
@@ -220,9 +219,8 @@ class ErrorAccumulator:
 
     def add_reference(self, estimate_mm: U16, ref: Reference) -> None:
         """`add` with the frame's reference prepared beforehand (`prepare_reference`)."""
-        check_z16(estimate_mm)
-        if estimate_mm.shape != ref.raw.shape:
-            raise ValueError(f"estimate {estimate_mm.shape} and raw {ref.raw.shape} differ")
+        h, w = ref.raw.shape
+        check_shape("estimate", estimate_mm, "H W", {"H": h, "W": w}, dtype=np.uint16)
         est_valid = estimate_mm > 0
         raw_valid = ref.raw > 0
         scored = ref.scored & est_valid

@@ -28,6 +28,7 @@ import numpy.typing as npt
 
 from capture_service.denoise.quality import FLYING_MM, edge_band
 from capture_service.frames import check_z16
+from capture_service.shapes import check_shape
 
 U16 = npt.NDArray[np.uint16]
 Mask = npt.NDArray[np.bool_]
@@ -39,8 +40,8 @@ BOOTSTRAP = 1000
 
 def region_masks(raw: U16, truth: U16) -> dict[str, Mask]:
     """`(H, W)` masks of every region in `REGIONS` for one frame (see the module docstring)."""
-    check_z16(raw)
-    check_z16(truth)
+    sizes = check_shape("raw", raw, "H W", dtype=np.uint16)
+    check_shape("truth", truth, "H W", sizes, dtype=np.uint16)
     scored = (raw > 0) & (truth > 0)
     flying = scored & (np.abs(raw.astype(np.float32) - truth.astype(np.float32)) > FLYING_MM)
     rest = scored & ~flying

@@ -25,6 +25,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from capture_service.shapes import check_shape
+
 MIN_DEPTH_M = 1e-3  # points nearer than this to (or behind) the target camera are dropped
 
 
@@ -177,6 +179,12 @@ def forward_splat(
     Several sources splat into one target by summing their `accum` and `weight_sum` before
     `normalise`, so the soft z-buffer arbitrates between views as well as within one.
     """
+    sizes = check_shape("src_depth", src_depth, "B 1 H W")
+    check_shape("src_values", src_values, "B * H W", sizes)
+    check_shape("src_mask", src_mask, "B 1 H W", sizes)
+    check_shape("K_src", K_src, "B 3 3", sizes)
+    check_shape("K_tgt", K_tgt, "B 3 3", sizes)
+    check_shape("T_tgt_src", T_tgt_src, "B 4 4", sizes)
     points = transform(deproject(src_depth, K_src), T_tgt_src)  # (B, 3, H, W) target camera
     uv, z = project(points, K_tgt, min_depth)
     in_front = z > min_depth

@@ -19,6 +19,8 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
+from capture_service.shapes import check_shape
+
 F32 = npt.NDArray[np.float32]
 
 BASELINE_M = 0.055
@@ -75,6 +77,8 @@ class D415DepthModel:
         (0 elsewhere), both millimetres. Adds the imager's read noise to `ir` in place."""
         p = self.preset
         h, w = self.height, self.width
+        check_shape("depth", depth, "H W", {"H": h, "W": w}, dtype=np.uint16)
+        check_shape("ir", ir, "H W", {"H": h, "W": w}, dtype=np.uint8)
         # matching confidence: local IR contrast (12x12 window), at half resolution
         confident = np.empty((h, w), np.uint8)
         _confidence(
