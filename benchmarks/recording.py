@@ -69,8 +69,8 @@ def one_run(
         def counts() -> dict[str, Any]:
             stats = service.denoise.stats if service.denoise is not None else None
             return {
-                "published": {c: m.published for c, m in service._metrics.items()},
-                "dropped": service._sets_dropped,
+                "published": {c: m.published for c, m in service.health.cameras.items()},
+                "dropped": service.health.sets_dropped,
                 "written": rec.written if rec else 0,
                 "rec_dropped": rec.dropped if rec else 0,
                 "bytes": rec.bytes if rec else 0,
@@ -83,7 +83,7 @@ def one_run(
         time.sleep(seconds)
         cpu1, t1 = time.process_time(), time.monotonic()
         after = counts()
-        latency = [v for m in service._metrics.values() for v in m.latency_ms]
+        latency = [v for m in service.health.cameras.values() for v in m.latency_ms]
     finally:
         service.close()
     wall = t1 - t0

@@ -114,6 +114,8 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=30, help="record one set in N (disk space)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/soak.json"))
     args = ap.parse_args()
+    if args.minutes < 2:
+        ap.error(f"--minutes {args.minutes:g}: give 2 or more (the first minute is the warm-up)")
     work = Path(tempfile.mkdtemp(prefix="soak-"))
     ep = f"tcp/127.0.0.1:{free_port()}"
     seconds = args.minutes * 60

@@ -55,10 +55,10 @@ def one_run(seconds: float, every_nth: int | None, folder: Path) -> dict[str, An
 
         def counts() -> dict[str, Any]:
             return {
-                "published": {c: m.published for c, m in service._metrics.items()},
-                "sets": service._sets_published,
+                "published": {c: m.published for c, m in service.health.cameras.items()},
+                "sets": service.health.sets_published,
                 "partial": service.assembler.stats.partial,
-                "dropped": service._sets_dropped,
+                "dropped": service.health.sets_dropped,
                 "logged": logger.counters.logged if logger is not None else 0,
                 "logger_dropped": logger.counters.dropped if logger is not None else 0,
             }
@@ -68,7 +68,7 @@ def one_run(seconds: float, every_nth: int | None, folder: Path) -> dict[str, An
         time.sleep(seconds)
         cpu1, t1 = time.process_time(), time.monotonic()
         after = counts()
-        latency = [v for m in service._metrics.values() for v in m.latency_ms]
+        latency = [v for m in service.health.cameras.values() for v in m.latency_ms]
     finally:
         service.close()
     wall = t1 - t0
