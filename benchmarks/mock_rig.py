@@ -27,14 +27,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from capture_service.config import CameraConfig, ServiceConfig
+from capture_service.config import MockCameraConfig, ServiceConfig
 from capture_service.sources.base import DeviceLost
 from capture_service.sources.mock.rig import MockRig
 
 
 def rig_config(width: int, height: int) -> ServiceConfig:
     cams = [
-        CameraConfig(
+        MockCameraConfig(
             name=f"cam{i}",
             serial=f"MOCK{i:08d}",
             width=width,

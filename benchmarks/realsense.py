@@ -26,13 +26,13 @@ sys.path.insert(0, str(ROOT / "tests"))
 from common import write_report  # noqa: E402
 from realsense_fakes import FakeD415, FakeDirectory  # noqa: E402
 
-from capture_service.config import CameraConfig, ServiceConfig  # noqa: E402
+from capture_service.config import RealSenseCameraConfig, ServiceConfig  # noqa: E402
 from capture_service.sources import create_sources  # noqa: E402
 
 
 def measure(width: int, height: int, frames: int) -> dict[str, float]:
     fake = FakeD415("817612079999", width=width, height=height, fps=30)
-    cam = CameraConfig(
+    cam = RealSenseCameraConfig(
         name="cam0", serial=fake.serial, backend="realsense", width=width, height=height
     )
     camera = create_sources(ServiceConfig(cameras=[cam]), FakeDirectory([fake]))[0]

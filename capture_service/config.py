@@ -8,10 +8,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    model_validator,
+)
 
 from capture_service.denoise import DEFAULT_ENGINE, GPU_PROVIDERS
 from capture_service.errors import ConfigError
@@ -67,7 +75,7 @@ class SyncConfig(_Model):
     )
 
 
-class MockCameraConfig(_Model):
+class MockFaults(_Model):
     """Simulation knobs of one mock camera: faults to exercise the pipeline."""
 
     drop_probability: float = Field(0.0, ge=0, le=1, description="Chance a frame is lost on USB.")
@@ -148,7 +156,7 @@ class ColorConfig(_Model):
     )
 
 
-class RealSenseCameraConfig(_Model):
+class RealSenseOptions(_Model):
     """Device settings of one RealSense camera (backend realsense or realsense-playback)."""
 
     advanced_json: Path | None = Field(
@@ -179,9 +187,12 @@ class RealSenseCameraConfig(_Model):
     loop: bool = Field(False, description="realsense-playback: start again at the end.")
 
 
-class CameraConfig(_Model):
+class _CameraBase(_Model):
+    """What every camera has, whatever its backend."""
+
     name: str = Field(pattern=KEY_CHUNK, description="Name used in topics and the viewer.")
     serial: str = Field(min_length=1, description="Device serial number.")
+    # each backend's class narrows it to its own name (the union below picks the class by it)
     backend: Backend = Field("mock", description="Where frames come from.")
     width: int = Field(640, gt=0, le=4096)
     height: int = Field(360, gt=0, le=4096)
@@ -193,38 +204,103 @@ class CameraConfig(_Model):
         "high_accuracy", description="D415 visual preset."
     )
     color: ColorConfig = Field(default_factory=ColorConfig)
-    mock: MockCameraConfig = Field(default_factory=MockCameraConfig)
-    realsense: RealSenseCameraConfig = Field(default_factory=RealSenseCameraConfig)
 
     @model_validator(mode="after")
-    def _check_backend(self) -> CameraConfig:
-        color = self.color
-        if color.align and not color.rgb:
+    def _check_color(self) -> _CameraBase:
+        if self.color.align and not self.color.rgb:
             raise ValueError(
                 f"camera {self.name}: color.align registers the RGB camera to depth; turn "
                 "color.rgb on too, or remove color.align"
             )
+        return self
+
+
+class MockCameraConfig(_CameraBase):
+    """A simulated D415 of the mock rig (the default backend)."""
+
+    backend: Literal["mock"] = Field("mock", description="Where frames come from.")
+    mock: MockFaults = Field(default_factory=MockFaults)
+
+
+class RealSenseCameraConfig(_CameraBase):
+    """An attached D415, opened by serial."""
+
+    backend: Literal["realsense"] = Field(description="Where frames come from.")
+    realsense: RealSenseOptions = Field(default_factory=RealSenseOptions)
+
+    @model_validator(mode="after")
+    def _check_modes(self) -> RealSenseCameraConfig:
+        color = self.color
         color_mode = (color.width, color.height, self.fps)
-        if color.rgb and self.backend == "realsense" and color_mode not in COLOR_MODES:
+        if color.rgb and color_mode not in COLOR_MODES:
             allowed = ", ".join(f"{w}x{h}@{f}" for w, h, f in COLOR_MODES if f == self.fps)
             raise ValueError(
                 f"camera {self.name}: color {color.width}x{color.height}@{self.fps} is not an "
                 f"RGB mode of the D415 at the depth's {self.fps} fps; use one of "
                 f"{allowed or 'none: run depth at 30 or 60 fps'}"
             )
-        mode = (self.width, self.height, self.fps)
-        if self.backend == "realsense" and mode not in REALSENSE_MODES:
+        if (self.width, self.height, self.fps) not in REALSENSE_MODES:
             allowed = ", ".join(f"{w}x{h}@{f}" for w, h, f in REALSENSE_MODES)
             raise ValueError(
                 f"camera {self.name}: {self.width}x{self.height}@{self.fps} is not a supported "
                 f"D415 depth mode; use one of {allowed}"
             )
-        if self.backend == "realsense-playback" and self.realsense.file is None:
+        return self
+
+
+class RealSensePlaybackCameraConfig(_CameraBase):
+    """A librealsense recording (.db3) played as if its camera were attached."""
+
+    backend: Literal["realsense-playback"] = Field(description="Where frames come from.")
+    realsense: RealSenseOptions = Field(default_factory=RealSenseOptions)
+
+    @model_validator(mode="after")
+    def _check_file(self) -> RealSensePlaybackCameraConfig:
+        if self.realsense.file is None:
             raise ValueError(
                 f"camera {self.name}: backend realsense-playback needs realsense.file "
                 "(a .db3 recording)"
             )
         return self
+
+
+class ReplayCameraConfig(_CameraBase):
+    """A camera of a recording this service wrote (`replay.recording`)."""
+
+    backend: Literal["replay"] = Field(description="Where frames come from.")
+
+
+def _backend_of(value: Any) -> str:
+    if isinstance(value, dict):
+        backend = value.get("backend", "mock")
+        return backend if isinstance(backend, str) else ""
+    return str(getattr(value, "backend", ""))
+
+
+BACKENDS: tuple[Backend, ...] = get_args(Backend)
+
+# One settings class per backend, chosen by `backend` (mock when left out): a camera carries
+# the settings its backend reads and no others.
+CameraConfig = Annotated[
+    Annotated[MockCameraConfig, Tag("mock")]
+    | Annotated[RealSenseCameraConfig, Tag("realsense")]
+    | Annotated[RealSensePlaybackCameraConfig, Tag("realsense-playback")]
+    | Annotated[ReplayCameraConfig, Tag("replay")],
+    Discriminator(
+        _backend_of,
+        custom_error_type="backend",
+        custom_error_message=f"backend must be one of {', '.join(BACKENDS)}",
+    ),
+]
+CAMERA_CLASSES: dict[str, type[_CameraBase]] = {
+    "mock": MockCameraConfig,
+    "realsense": RealSenseCameraConfig,
+    "realsense-playback": RealSensePlaybackCameraConfig,
+    "replay": ReplayCameraConfig,
+}
+# the cameras librealsense opens: attached, or played from its recording
+RealSenseDeviceConfig = RealSenseCameraConfig | RealSensePlaybackCameraConfig
+REALSENSE_DEVICES = (RealSenseCameraConfig, RealSensePlaybackCameraConfig)
 
 
 class MockRigConfig(_Model):
@@ -516,7 +592,7 @@ def enable_color(config: ServiceConfig, mode: str) -> None:
             }
         )
         try:
-            cameras.append(CameraConfig.model_validate(cam.model_dump() | {"color": color.model_dump()}))  # fmt: skip
+            cameras.append(type(cam).model_validate(cam.model_dump() | {"color": color.model_dump()}))  # fmt: skip
         except ValidationError as exc:
             raise ValueError(exc.errors()[0]["msg"].removeprefix("Value error, ")) from None
     config.cameras = cameras
@@ -536,7 +612,7 @@ def _mock_cameras(num_cameras: int = 4) -> list[dict[str, str]]:
 
 def default_mock_config(num_cameras: int = 4) -> ServiceConfig:
     """The built-in rig: four simulated D415s on the H-frame, cam0 the sync master."""
-    return ServiceConfig(cameras=[CameraConfig(**c) for c in _mock_cameras(num_cameras)])
+    return ServiceConfig(cameras=[MockCameraConfig(**c) for c in _mock_cameras(num_cameras)])
 
 
 # --- loading -----------------------------------------------------------------------------------
@@ -591,8 +667,9 @@ def _check_files(config: ServiceConfig, root: yaml.Node | None, source: str) -> 
         ),
     ]
     for i, cam in enumerate(config.cameras):
-        named.append((("cameras", i, "realsense", "advanced_json"), cam.realsense.advanced_json))
-        named.append((("cameras", i, "realsense", "file"), cam.realsense.file))
+        if isinstance(cam, REALSENSE_DEVICES):
+            named.append((("cameras", i, "realsense", "advanced_json"), cam.realsense.advanced_json))  # fmt: skip
+            named.append((("cameras", i, "realsense", "file"), cam.realsense.file))
     folder = config.replay.recording
     replayed = config.cameras[0].backend == "replay"
     if replayed and folder is not None and not (folder / "session.json").is_file():
@@ -624,25 +701,35 @@ def _resolve_paths(config: ServiceConfig, base_dir: Path) -> None:
     if config.viewer.mode == "save" and config.viewer.target:
         config.viewer.target = str(fix(Path(config.viewer.target)))
     for cam in config.cameras:
-        cam.realsense.advanced_json = fix(cam.realsense.advanced_json)
-        cam.realsense.file = fix(cam.realsense.file)
+        if isinstance(cam, REALSENSE_DEVICES):
+            cam.realsense.advanced_json = fix(cam.realsense.advanced_json)
+            cam.realsense.file = fix(cam.realsense.file)
     config.denoiser.model = fix(config.denoiser.model)
 
 
 def _describe(exc: ValidationError, root: yaml.Node | None, source: str) -> str:
     lines = []
     for err in exc.errors():
-        loc: Sequence[int | str] = err["loc"]
+        loc, backend = _untagged(err["loc"])
+        if err["type"] == "backend":  # the union's tag names no camera class
+            loc = [*loc, "backend"]
+            given = err.get("input")
+            err = {**err, "input": given.get("backend") if isinstance(given, dict) else given}
         key = ".".join(str(p) for p in loc) or "(top level)"
         at = where(source, root, loc)
         if err["type"] == "extra_forbidden":
             field = loc[-1] if loc else "?"
-            msg = f"unknown key {field!r}; remove it or check its spelling"
-            parent = ".".join(str(p) for p in loc[:-1])
-            if parent:
-                msg += f" (allowed in {parent}: {_allowed_keys(loc[:-1])})"
+            sections = {"mock": "mock", "realsense": "realsense or realsense-playback"}
+            if len(loc) == 3 and loc[0] == "cameras" and field in sections and backend:
+                msg = (
+                    f"{key}: {field} settings are for backend {sections[str(field)]}, and this "
+                    f"camera's backend is {backend}; remove them, or set its backend"
+                )
             else:
-                msg += f" (allowed: {_allowed_keys(())})"
+                msg = f"unknown key {field!r}; remove it or check its spelling"
+                parent = ".".join(str(p) for p in loc[:-1])
+                allowed = _allowed_keys(loc[:-1], backend)
+                msg += f" (allowed in {parent}: {allowed})" if parent else f" (allowed: {allowed})"
         else:
             msg = f"{key}: {err['msg']}"
             if (
@@ -655,10 +742,27 @@ def _describe(exc: ValidationError, root: yaml.Node | None, source: str) -> str:
     return "\n".join(lines) if len(lines) > 1 else lines[0]
 
 
-def _allowed_keys(loc: Sequence[int | str]) -> str:
+def _untagged(loc: Sequence[int | str]) -> tuple[list[int | str], str | None]:
+    """An error's location without the backend pydantic puts after a camera's index (the
+    union's tag), and that backend: file:line lookups and messages use the file's keys."""
+    parts = list(loc)
+    if (
+        len(parts) >= 3
+        and parts[0] == "cameras"
+        and isinstance(parts[1], int)
+        and parts[2] in CAMERA_CLASSES
+    ):
+        return parts[:2] + parts[3:], str(parts[2])
+    return parts, None
+
+
+def _allowed_keys(loc: Sequence[int | str], backend: str | None = None) -> str:
     model: Any = ServiceConfig
     for part in loc:
         if isinstance(part, int):
+            continue
+        if model is ServiceConfig and part == "cameras":
+            model = CAMERA_CLASSES.get(backend or "mock", MockCameraConfig)
             continue
         field = model.model_fields.get(part)
         if field is None:

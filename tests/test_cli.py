@@ -28,7 +28,7 @@ def test_unknown_config_key_exits_non_zero_with_one_message(tmp_path):
     assert "Traceback" not in result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert lines == [
-        f"capture-service: error: {cfg}:3: unknown key 'colour'; remove it or check its spelling (allowed in cameras.0: name, serial, backend, width, height, fps, sync_role, preset, color, mock, realsense)"
+        f"capture-service: error: {cfg}:3: unknown key 'colour'; remove it or check its spelling (allowed in cameras.0: name, serial, backend, width, height, fps, sync_role, preset, color, mock)"
     ]
 
 

@@ -7,7 +7,13 @@ from pathlib import Path
 import pytest
 
 from capture_service.calibration import load_rig_calibration
-from capture_service.config import default_mock_config, load_config, parse_config
+from capture_service.config import (
+    MockCameraConfig,
+    RealSenseCameraConfig,
+    default_mock_config,
+    load_config,
+    parse_config,
+)
 from capture_service.errors import ConfigError
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
@@ -141,3 +147,29 @@ def test_save_path_and_recordings_folder_resolve_against_the_config_folder(tmp_p
 def test_a_replayed_rig_without_its_recording_fails_at_load(tmp_path):
     with pytest.raises(ConfigError, match=r"r.yaml:1: .*backend replay needs replay.recording"):
         parse_config("cameras:\n  - {name: c, serial: '1', backend: replay}\n", source="r.yaml")
+
+
+def test_each_backend_gets_its_own_settings_class_and_only_its_own_sections():
+    config = parse_config(
+        "cameras:\n"
+        "  - {name: a, serial: '1', mock: {drop_probability: 0.1}}\n"
+        "  - {name: b, serial: '2', backend: mock}\n",
+        source="r.yaml",
+    )
+    assert [type(c) for c in config.cameras] == [MockCameraConfig, MockCameraConfig]
+    assert config.cameras[0].mock.drop_probability == 0.1
+    rs = parse_config(
+        "cameras:\n  - {name: a, serial: '1', backend: realsense, realsense: {emitter: false}}\n"
+    ).cameras[0]
+    assert isinstance(rs, RealSenseCameraConfig) and not rs.realsense.emitter
+    assert not hasattr(rs, "mock")
+    text = "cameras:\n  - name: a\n    serial: '1'\n    backend: realsense\n    mock:\n      sync_cable: false\n"  # fmt: skip
+    with pytest.raises(ConfigError, match=r"^r\.yaml:5: cameras\.0\.mock: mock settings are for backend mock, and this camera's backend is realsense; remove them, or set its backend$"):  # fmt: skip
+        parse_config(text, source="r.yaml")
+    with pytest.raises(ConfigError, match=r"^r\.yaml:4: cameras\.0\.realsense: realsense settings are for backend realsense or realsense-playback, and this camera's backend is mock"):  # fmt: skip
+        parse_config("cameras:\n  - name: a\n    serial: '1'\n    realsense: {emitter: false}\n", source="r.yaml")  # fmt: skip
+    with pytest.raises(ConfigError, match=r"^r\.yaml:4: cameras\.0\.backend: backend must be one of mock, realsense, realsense-playback, replay \(got 'kinect'\)$"):  # fmt: skip
+        parse_config("cameras:\n  - name: a\n    serial: '1'\n    backend: kinect\n", source="r.yaml")  # fmt: skip
+    # errors inside a camera still name the key's own line
+    with pytest.raises(ConfigError, match=r"^r\.yaml:5: cameras\.0\.realsense\.open_attempts: "):
+        parse_config("cameras:\n  - name: a\n    serial: '1'\n    backend: realsense\n    realsense: {open_attempts: 99}\n", source="r.yaml")  # fmt: skip

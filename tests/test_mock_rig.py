@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from capture_service.config import CameraConfig, ServiceConfig, default_mock_config
+from capture_service.config import MockCameraConfig, ServiceConfig, default_mock_config
 from capture_service.sources.base import DeviceLost, DeviceUnavailable
 from capture_service.sources.mock.d415 import BASELINE_M, PRESETS, D415DepthModel
 from capture_service.sources.mock.rig import MockRig
@@ -22,7 +22,7 @@ def rig() -> MockRig:
 
 def rig_with(**camera_overrides: object) -> MockRig:
     cams = [
-        CameraConfig(name=f"cam{i}", serial=f"S{i}", **camera_overrides)  # type: ignore[arg-type]
+        MockCameraConfig(name=f"cam{i}", serial=f"S{i}", **camera_overrides)  # type: ignore[arg-type]
         for i in range(2)
     ]
     return MockRig(ServiceConfig(cameras=cams))
@@ -187,7 +187,7 @@ def test_hardware_sync_aligns_frame_boundaries_within_100us(rig):
 
 def test_free_running_cameras_drift_apart():
     cams = [
-        CameraConfig(name=f"cam{i}", serial=f"S{i}", mock={"clock_drift_ppm": ppm})  # type: ignore[arg-type]
+        MockCameraConfig(name=f"cam{i}", serial=f"S{i}", mock={"clock_drift_ppm": ppm})  # type: ignore[arg-type]
         for i, ppm in enumerate((25.0, -25.0))
     ]
     rig = MockRig(ServiceConfig(cameras=cams))

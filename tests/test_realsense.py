@@ -22,7 +22,7 @@ from realsense_fakes import (
     ir_pattern,
 )
 
-from capture_service.config import CameraConfig, ServiceConfig, parse_config
+from capture_service.config import RealSenseCameraConfig, ServiceConfig, parse_config
 from capture_service.errors import DeviceError, UserError
 from capture_service.frames import Frame, FrameSet
 from capture_service.sources import CameraReader, create_sources
@@ -39,7 +39,7 @@ def rig_config(
     n: int = 4, timeout_s: float = 0.3, attempts: int = 3, **camera: object
 ) -> ServiceConfig:
     cams = [
-        CameraConfig(
+        RealSenseCameraConfig(
             name=f"cam{i}",
             serial=SERIALS[i],
             backend="realsense",
@@ -283,7 +283,7 @@ def test_a_real_d415_streams():
     from capture_service.sources.realsense.devices import ContextDirectory
 
     serial = devices[0].get_info(rs.camera_info.serial_number)
-    cam = CameraConfig(name="cam0", serial=serial, backend="realsense")
+    cam = RealSenseCameraConfig(name="cam0", serial=serial, backend="realsense")
     camera = RealSenseCamera(cam, np.eye(4), ContextDirectory())
     camera.connect()
     try:
@@ -369,7 +369,7 @@ def test_a_recording_plays_back_byte_identical_through_the_service(tmp_path, ser
 
     fake = FakeD415(SERIALS[0])
     path = tmp_path / "cam0.db3"
-    cam = CameraConfig(name="cam0", serial=SERIALS[0], backend="realsense")
+    cam = RealSenseCameraConfig(name="cam0", serial=SERIALS[0], backend="realsense")
     fake.start()
     try:
         result = record_raw(cam, path, duration_s=1.5, directory=FakeDirectory([fake]))

@@ -63,7 +63,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         return _record_sets(args)
     if args.serial is None and args.camera is None:
         raise UserError("record --raw-sdk needs --serial S or --camera NAME (with --config)")
-    from capture_service.config import CameraConfig, load_config
+    from capture_service.config import RealSenseCameraConfig, load_config
     from capture_service.sources.realsense.record import record_raw
 
     if args.camera:
@@ -73,9 +73,11 @@ def cmd_record(args: argparse.Namespace) -> int:
         cams = {c.name: c for c in config.cameras}
         if args.camera not in cams:
             raise UserError(f"{args.config}: no camera {args.camera!r} (it has: {', '.join(cams)})")
-        cam = cams[args.camera].model_copy(update={"backend": "realsense"})
+        # its device settings, if the config gives it any; the rest of a camera carries over
+        fields = cams[args.camera].model_dump(exclude={"backend", "mock"})
+        cam = RealSenseCameraConfig.model_validate(fields | {"backend": "realsense"})
     else:
-        cam = CameraConfig(name="cam0", serial=args.serial, backend="realsense")
+        cam = RealSenseCameraConfig(name="cam0", serial=args.serial, backend="realsense")
     stop = threading.Event()
     install_stop_handlers(stop.set)
 

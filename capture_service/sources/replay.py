@@ -320,7 +320,7 @@ def replay_config(
 ) -> ServiceConfig:
     """A config that plays `folder`: its cameras as recorded (names, serials, modes, sync
     roles), the rig's name; everything else (Zenoh, denoiser, viewer, recorder) from `base`."""
-    from capture_service.config import CameraConfig, ReplayConfig, default_mock_config
+    from capture_service.config import ReplayCameraConfig, ReplayConfig, default_mock_config
 
     try:
         reader = RecordingReader(folder)
@@ -340,7 +340,7 @@ def replay_config(
             align=bool(c and c.aligned), ir_rgb=info.ir_format == "rgb8",
         )  # fmt: skip
         cameras.append(
-            CameraConfig(
+            ReplayCameraConfig(
                 name=name,
                 serial=info.serial,
                 backend="replay",

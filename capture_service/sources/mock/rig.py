@@ -29,7 +29,7 @@ import numpy.typing as npt
 from capture_service.calibration import CameraCalibration, load_rig_calibration
 from capture_service.calibration.board import BoardSpec
 from capture_service.color import DepthToColor
-from capture_service.config import CameraConfig, ServiceConfig
+from capture_service.config import MockCameraConfig, ServiceConfig
 from capture_service.frames import CameraInfo, ColorFrame, ColorInfo, Frame
 from capture_service.sources.base import CameraSource, DeviceLost, DeviceUnavailable, GlobalClock
 from capture_service.sources.mock.board import MockBoard
@@ -110,7 +110,7 @@ class MockRig:
         self.cameras = [
             MockCamera(self, cam, index, self.calibration.camera(cam.name))
             for index, cam in enumerate(cams)
-            if cam.backend == "mock"
+            if isinstance(cam, MockCameraConfig)
         ]
         master = next((c for c in self.cameras if c.config.sync_role == "master"), None)
         self.master_drift = master.drift if master is not None else 0.0
@@ -222,7 +222,7 @@ class MockCamera(CameraSource):
     """One simulated D415."""
 
     def __init__(
-        self, rig: MockRig, config: CameraConfig, index: int, calib: CameraCalibration
+        self, rig: MockRig, config: MockCameraConfig, index: int, calib: CameraCalibration
     ) -> None:
         super().__init__(config.name)
         self.rig = rig

@@ -11,7 +11,11 @@ import logging
 import numpy as np
 
 from capture_service.calibration import load_rig_calibration
-from capture_service.config import CameraConfig, ServiceConfig
+from capture_service.config import (
+    RealSenseCameraConfig,
+    RealSensePlaybackCameraConfig,
+    ServiceConfig,
+)
 from capture_service.sources.base import CameraSource
 from capture_service.sources.realsense.devices import ContextDirectory, DeviceDirectory
 
@@ -33,9 +37,11 @@ def create_realsense_sources(
         else:
             pose = np.eye(4)
             uncalibrated.append(cam.name)
-        if cam.backend == "realsense-playback":
+        if isinstance(cam, RealSensePlaybackCameraConfig):
             source: RealSenseCamera = RealSensePlayback(cam, pose)
         else:
+            # create_sources routes only realsense and realsense-playback cameras here
+            assert isinstance(cam, RealSenseCameraConfig), cam.backend
             if directory is None:
                 directory = ContextDirectory()
             source = RealSenseCamera(cam, pose, directory)
@@ -71,7 +77,7 @@ def rig_config_for(serials: list[str]) -> ServiceConfig | None:
         return None
     several = len(serials) > 1
     cameras = [
-        CameraConfig(
+        RealSenseCameraConfig(
             name=f"cam{i}",
             serial=serial,
             backend="realsense",

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from capture_service.color import ColorPairing, DepthToColor
-from capture_service.config import CameraConfig
+from capture_service.config import RealSenseDeviceConfig, RealSensePlaybackCameraConfig
 from capture_service.errors import DeviceError
 from capture_service.frames import Backend, CameraInfo, ColorFrame, ColorInfo, Frame, Intrinsics
 from capture_service.sources.base import (
@@ -121,7 +121,10 @@ class RealSenseCamera(CameraSource):
     backend: Backend = "realsense"
 
     def __init__(
-        self, cam: CameraConfig, T_rig_camera: npt.NDArray[np.float64], directory: DeviceDirectory
+        self,
+        cam: RealSenseDeviceConfig,
+        T_rig_camera: npt.NDArray[np.float64],
+        directory: DeviceDirectory,
     ) -> None:
         super().__init__(cam.name)
         self.cam = cam
@@ -638,7 +641,9 @@ class RealSensePlayback(RealSenseCamera):
 
     backend: Backend = "replay"
 
-    def __init__(self, cam: CameraConfig, T_rig_camera: npt.NDArray[np.float64]) -> None:
+    def __init__(
+        self, cam: RealSensePlaybackCameraConfig, T_rig_camera: npt.NDArray[np.float64]
+    ) -> None:
         assert cam.realsense.file is not None  # the config validator requires it
         self._file = Path(cam.realsense.file)
         if not self._file.exists():

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture_service.config import CameraConfig
+from capture_service.config import RealSenseCameraConfig
 from capture_service.errors import UserError
 from capture_service.sources.realsense.camera import RealSenseCamera
 from capture_service.sources.realsense.devices import (
@@ -35,7 +35,7 @@ class RawRecording:
 
 
 def record_raw(
-    cam: CameraConfig,
+    cam: RealSenseCameraConfig,
     out: Path,
     duration_s: float | None,
     directory: DeviceDirectory | None = None,
