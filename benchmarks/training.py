@@ -96,7 +96,7 @@ def step_speed(repeats: int, threads: int) -> list[dict[str, Any]]:
             model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
             depth = depth.contiguous(memory_format=torch.channels_last)
             mask = mask.contiguous(memory_format=torch.channels_last)
-        b = type(batch)(depth, mask, batch.truth, batch.ir, batch.K, batch.T_rig_camera)
+        b = type(batch)(depth, mask, batch.truth, batch.images, batch.K, batch.T_rig_camera)
         opt = torch.optim.Adam(model.parameters(), lr=1e-4)
 
         def step(model: DenoiserNet = model, b: Any = b, opt: Any = opt, bf16: bool = bf16) -> None:
