@@ -151,7 +151,8 @@ class Reference:
 
 
 def prepare_reference(raw_mm: U16, truth_mm: U16, k: IntrinsicsLike) -> Reference:
-    """The per-frame part of the metrics (masks, edge band, the truth's normals)."""
+    """The per-frame part of the metrics (masks, edge band, the truth's normals) of `raw_mm`
+    and `truth_mm`, both `(H, W)` z16 millimetres (0 = invalid / unknown)."""
     sizes = check_shape("raw", raw_mm, "H W", dtype=np.uint16)
     check_shape("truth", truth_mm, "H W", sizes, dtype=np.uint16)
     edges = depth_edges(truth_mm)
@@ -214,7 +215,8 @@ class ErrorAccumulator:
     dropped: int = 0  # raw- and truth-valid pixels the estimate invalidated
 
     def add(self, estimate_mm: U16, raw_mm: U16, truth_mm: U16, k: IntrinsicsLike) -> None:
-        """Add one frame: the denoiser's output for `raw_mm`, against `truth_mm`."""
+        """Add one frame: the denoiser's output for `raw_mm`, against `truth_mm` (all three
+        `(H, W)` z16 millimetres)."""
         self.add_reference(estimate_mm, prepare_reference(raw_mm, truth_mm, k))
 
     def add_reference(self, estimate_mm: U16, ref: Reference) -> None:
@@ -324,7 +326,7 @@ def _share(part: int, whole: int) -> float | None:
 
 
 def check_float_depth(depth_m: npt.NDArray[np.floating[Any]], max_m: float = 65.535) -> dict[str, Any]:  # fmt: skip
-    """Counts of values a float depth map (a model's output, metres) must not hold.
+    """Counts of values a float depth map (a model's output, `(H, W)` metres) must not hold.
 
     uint16 maps cannot hold NaN or infinity, but a network's float output can, and casting it
     to z16 silently turns those into arbitrary depths. 0 is allowed (no measurement); negative
@@ -392,7 +394,8 @@ def real_frame_checks(
     selection_sigma_px: float = SELECTION_SIGMA_PX,
     selection_relative_rms: float = SELECTION_RELATIVE_RMS,
 ) -> dict[str, Any]:
-    """Checks of a denoiser on a real frame, which has no truth.
+    """Checks of a denoiser on a real frame, which has no truth: `estimate_mm` and `raw_mm`
+    `(H, W)` z16 millimetres, `k` the frame's intrinsics.
 
     Holes: `invalid_stays_invalid` (raw 0, estimate not: must be 0) and `valid_kept`.
 

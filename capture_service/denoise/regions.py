@@ -27,7 +27,6 @@ import numpy as np
 import numpy.typing as npt
 
 from capture_service.denoise.quality import FLYING_MM, edge_band
-from capture_service.frames import check_z16
 from capture_service.shapes import check_shape
 
 U16 = npt.NDArray[np.uint16]
@@ -66,8 +65,10 @@ class RegionScores:
     sums: dict[str, dict[str, npt.NDArray[np.float64]]] = field(default_factory=dict)
 
     def add(self, world: str, estimate: U16, truth: U16, masks: Mapping[str, Mask]) -> None:
-        """One frame's `estimate` against `truth`, in the regions `masks` (`region_masks`)."""
-        check_z16(estimate)
+        """One frame's `estimate` against `truth` (`(H, W)` z16 millimetres), in the regions
+        `masks` (`region_masks`, `(H, W)` each)."""
+        sizes = check_shape("estimate", estimate, "H W", dtype=np.uint16)
+        check_shape("truth", truth, "H W", sizes, dtype=np.uint16)
         err = estimate.astype(np.float64) - truth.astype(np.float64)
         per_world = self.sums.setdefault(world, {r: np.zeros(3) for r in REGIONS})
         for region in REGIONS:

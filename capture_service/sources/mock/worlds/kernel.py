@@ -179,7 +179,13 @@ def cast_world(
     dots_out: F32,
 ) -> None:  # pragma: no cover - compiled
     """Cast every pixel's ray at the world's primitives (rows of `table`); write the nearest
-    hit's depth (mm, 0 where none), its radiance under ambient light and its projected dots."""
+    hit's depth (mm, 0 where none), its radiance under ambient light and its projected dots.
+
+    `R` `(3, 3)` and `origin` `(3,)` (metres): the camera's pose in the rig frame; `fx`..`cy`
+    its pinhole intrinsics (pixels); `table` `(N, ROW)` the world; `tex` the projector's dot
+    texture and `tex_scale` its texels per unit of projected angle; `projector` `(3,)` metres.
+    Out: `depth` `(H, W)` uint16 millimetres, `radiance` and `dots_out` `(H, W)` float32.
+    """
     h, w = depth.shape
     n = table.shape[0]
     # per primitive: the camera origin in its frame, and a bounding sphere for a quick reject
