@@ -24,12 +24,17 @@ from typing import Any
 import cv2
 import numpy as np
 
+if sys.version_info >= (3, 14):
+    from compression import zstd
+else:
+    from backports import zstd
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common import write_report
 
 from capture_service.config import default_mock_config
-from capture_service.recording.format import PNG_PARAMS, decode_npy_zst, encode_image, zstd
+from capture_service.recording.format import PNG_PARAMS, decode_npy_zst, encode_image
 from capture_service.sources.mock.rig import MockRig
 
 REAL_FRAME = Path(__file__).resolve().parents[1] / "tests/data/d415_real/0_M11_depth_0.png"

@@ -38,7 +38,7 @@ from capture_service.transport.wire import (
     decode_image,
 )
 
-__all__ = ["CaptureClient", "ImageMessage", "JsonMessage", "Stream", "WireFormatError"]
+__all__ = ["CaptureClient", "ImageMessage", "JsonMessage", "Message", "Stream", "WireFormatError"]
 
 log = logging.getLogger(__name__)
 

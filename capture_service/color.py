@@ -23,6 +23,12 @@ import numpy.typing as npt
 from capture_service.frames import Intrinsics
 from capture_service.stats import percentile
 
+__all__ = [
+    "ColorPairing",
+    "DepthToColor",
+    "PairingStats",
+]
+
 U8 = npt.NDArray[np.uint8]
 
 

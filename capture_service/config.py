@@ -26,6 +26,40 @@ from capture_service.errors import ConfigError
 from capture_service.frames import Backend, SyncRole
 from capture_service.yaml_lines import load_with_lines, where
 
+__all__ = [
+    "BACKENDS",
+    "CAMERA_CLASSES",
+    "COLOR_MODES",
+    "KEY_CHUNK",
+    "REALSENSE_DEVICES",
+    "REALSENSE_MODES",
+    "CameraConfig",
+    "ColorConfig",
+    "DenoiserConfig",
+    "MetricsConfig",
+    "MockCameraConfig",
+    "MockFaults",
+    "MockRigConfig",
+    "RealSenseCameraConfig",
+    "RealSenseDeviceConfig",
+    "RealSenseOptions",
+    "RealSensePlaybackCameraConfig",
+    "RecorderConfig",
+    "ReplayCameraConfig",
+    "ReplayConfig",
+    "Ros2Config",
+    "Ros2Topic",
+    "ServiceConfig",
+    "SyncConfig",
+    "ViewerConfig",
+    "ZenohConfig",
+    "default_mock_config",
+    "dump_config",
+    "enable_color",
+    "load_config",
+    "parse_config",
+]
+
 # A Zenoh key chunk: rig and camera names become parts of key expressions.
 KEY_CHUNK = r"^[A-Za-z0-9_\-]+$"
 

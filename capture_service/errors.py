@@ -1,5 +1,7 @@
 """Errors an operator can fix. The CLI prints their message alone, without a traceback."""
 
+__all__ = ["ConfigError", "DeviceError", "ModelError", "UserError"]
+
 
 class UserError(Exception):
     """Bad input: a config, a file, a device. The message names what is wrong and how to fix it."""

@@ -10,6 +10,19 @@ import numpy.typing as npt
 
 from capture_service.shapes import check_shape
 
+__all__ = [
+    "Backend",
+    "CameraInfo",
+    "ColorFrame",
+    "ColorInfo",
+    "Frame",
+    "FrameSet",
+    "Intrinsics",
+    "IrFormat",
+    "SyncRole",
+    "check_z16",
+]
+
 SyncRole = Literal["master", "slave", "none"]
 Backend = Literal["mock", "realsense", "realsense-playback", "replay"]
 

@@ -29,13 +29,19 @@ __all__ = [
     "CameraStatus",
     "ColorStatus",
     "DenoiserStatus",
+    "Quantiles",
+    "RecorderState",
     "RecorderStatus",
     "RigHealth",
     "Ros2Status",
     "ServiceStatus",
     "SetsStatus",
+    "Spread",
+    "SyncCamera",
+    "SyncProblem",
     "SyncStatus",
     "ViewerStatus",
+    "stats_line",
 ]
 
 STATUS_VERSION = 1  # `v` of the status JSON; a change that breaks a reader bumps it

@@ -28,6 +28,12 @@ from typing import TextIO
 from capture_service.client import ImageMessage, Message
 from capture_service.stats import percentile
 
+__all__ = [
+    "COLUMNS",
+    "RATE_WINDOW_S",
+    "ListenReport",
+]
+
 RATE_WINDOW_S = 5.0
 COLUMNS = ("topic", "Hz", "MB/s", "gaps", "skipped", "host→pub", "infer", "transit")
 

@@ -26,6 +26,12 @@ from capture_service.health import (
     SetsStatus,
 )
 
+__all__ = [
+    "PREFIX",
+    "MetricsServer",
+    "StatusCollector",
+]
+
 log = logging.getLogger(__name__)
 
 PREFIX = "capture"

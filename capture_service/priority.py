@@ -6,6 +6,8 @@ import logging
 import os
 import threading
 
+__all__ = ["lower_this_thread"]
+
 log = logging.getLogger(__name__)
 
 

@@ -12,6 +12,8 @@ from collections import deque
 from collections.abc import Hashable
 from typing import Generic, TypeVar
 
+__all__ = ["DropOldest", "NewestWins"]
+
 T = TypeVar("T")
 K = TypeVar("K", bound=Hashable)
 

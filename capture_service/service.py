@@ -48,6 +48,10 @@ from capture_service.transport.wire import (
 )
 from capture_service.viewer.sink import SinkSpec, spec_from_config
 
+__all__ = [
+    "CaptureService",
+]
+
 log = logging.getLogger(__name__)
 
 

@@ -6,6 +6,8 @@ from collections.abc import Iterable
 
 import numpy as np
 
+__all__ = ["percentile"]
+
 
 def percentile(values: Iterable[float], q: float) -> float | None:
     """The `q`-th percentile (0-100) of `values`, linearly interpolated (numpy's default);

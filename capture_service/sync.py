@@ -17,6 +17,13 @@ from typing import Any
 
 from capture_service.frames import Frame, FrameSet
 
+__all__ = [
+    "CameraSyncStats",
+    "SyncAssembler",
+    "SyncMonitor",
+    "SyncStats",
+]
+
 
 @dataclass
 class CameraSyncStats:

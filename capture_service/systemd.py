@@ -12,6 +12,8 @@ import logging
 import os
 import socket
 
+__all__ = ["Notifier"]
+
 log = logging.getLogger(__name__)
 
 

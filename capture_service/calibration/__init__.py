@@ -20,6 +20,23 @@ from capture_service.errors import ConfigError
 from capture_service.frames import Intrinsics
 from capture_service.yaml_lines import load_with_lines, where
 
+__all__ = [
+    "BUILTIN_RIG",
+    "MAX_COLOR_OFFSET_M",
+    "MAX_TRANSLATION_M",
+    "NOMINAL_COLOR",
+    "NOMINAL_COLOR_INTRINSICS",
+    "NOMINAL_T_COLOR_DEPTH",
+    "RIGS_DIR",
+    "ROTATION_TOLERANCE",
+    "CameraCalibration",
+    "ColorCalibration",
+    "RigCalibration",
+    "builtin_calibration_text",
+    "load_rig_calibration",
+    "parse_rig_calibration",
+]
+
 
 def _rigs_dir() -> Path:
     """Inside the package when installed from a wheel, else `calibration/` at the top."""

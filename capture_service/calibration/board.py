@@ -13,6 +13,14 @@ import numpy.typing as npt
 
 from capture_service.errors import UserError
 
+__all__ = [
+    "SPEC_EXAMPLE",
+    "SPEC_FORM",
+    "BoardSpec",
+    "BoardSpecError",
+    "CalibrationError",
+]
+
 F64 = npt.NDArray[np.float64]
 I32 = npt.NDArray[np.int32]
 

@@ -13,6 +13,8 @@ import numpy.typing as npt
 
 from capture_service.calibration.se3 import apply_increment, skew
 
+__all__ = ["HUBER_PX", "BoardView", "Progress", "project", "refine"]
+
 F64 = npt.NDArray[np.float64]
 I32 = npt.NDArray[np.int32]
 # progress(stage, done, total): stage "detect" once per frame set read (total None: the frames

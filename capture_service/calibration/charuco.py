@@ -42,6 +42,8 @@ from capture_service.calibration.report import CalibrationResult, PairConsistenc
 from capture_service.calibration.se3 import difference, inverse, mean_pose, orthonormal
 from capture_service.frames import Intrinsics
 
+__all__ = ["calibrate_rig"]
+
 F64 = npt.NDArray[np.float64]
 I32 = npt.NDArray[np.int32]
 

@@ -13,6 +13,15 @@ from capture_service.calibration.board import BoardSpec, CalibrationError
 from capture_service.calibration.se3 import from_rt
 from capture_service.frames import Intrinsics
 
+__all__ = [
+    "MAX_VIEW_RMS_PX",
+    "MIN_CORNERS",
+    "BoardDetection",
+    "camera_model",
+    "detect_board",
+    "estimate_board_pose",
+]
+
 F64 = npt.NDArray[np.float64]
 I32 = npt.NDArray[np.int32]
 

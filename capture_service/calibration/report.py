@@ -13,6 +13,11 @@ import yaml
 
 from capture_service.calibration.board import BoardSpec, CalibrationError
 
+__all__ = [
+    "CalibrationResult",
+    "PairConsistency",
+]
+
 F64 = npt.NDArray[np.float64]
 I32 = npt.NDArray[np.int32]
 

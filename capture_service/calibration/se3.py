@@ -8,6 +8,16 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "apply_increment",
+    "difference",
+    "from_rt",
+    "inverse",
+    "mean_pose",
+    "orthonormal",
+    "skew",
+]
+
 F64 = npt.NDArray[np.float64]
 I32 = npt.NDArray[np.int32]
 

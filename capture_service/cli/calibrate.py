@@ -14,6 +14,8 @@ from capture_service.cli.common import (
 from capture_service.errors import UserError
 from capture_service.fileio import write_atomic
 
+__all__ = ["add_parser", "cmd_calibrate"]
+
 if TYPE_CHECKING:
     from capture_service.calibration.live import IrSet
 

@@ -15,6 +15,21 @@ from capture_service import __version__
 from capture_service.denoise import DEFAULT_ENGINE, SHIPPED_MODEL
 from capture_service.errors import UserError
 
+__all__ = [
+    "DEFAULT_MODEL",
+    "SubParsers",
+    "add_color_flag",
+    "add_engine_flags",
+    "add_pipeline_flags",
+    "add_zenoh_flags",
+    "apply_color_flag",
+    "apply_run_flags",
+    "install_stop_handlers",
+    "log",
+    "run_service",
+    "train_extra",
+]
+
 # argparse's own type for what add_subparsers() returns
 SubParsers = argparse._SubParsersAction
 

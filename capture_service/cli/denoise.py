@@ -19,6 +19,8 @@ from capture_service.cli.common import (
 )
 from capture_service.errors import UserError
 
+__all__ = ["add_parser", "cmd_denoise"]
+
 
 def add_parser(sub: SubParsers) -> None:
     denoise = sub.add_parser(

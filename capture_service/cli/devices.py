@@ -9,6 +9,8 @@ from capture_service.cli.common import (
     SubParsers,
 )
 
+__all__ = ["add_parser", "cmd_devices"]
+
 
 def add_parser(sub: SubParsers) -> None:
     devices = sub.add_parser("devices", help="list attached RealSense cameras")

@@ -12,6 +12,8 @@ from capture_service.cli.common import (
 )
 from capture_service.errors import UserError
 
+__all__ = ["add_parser", "cmd_evaluate"]
+
 
 def add_parser(sub: SubParsers) -> None:
     evaluate = sub.add_parser(

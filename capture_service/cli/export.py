@@ -11,6 +11,8 @@ from capture_service.cli.common import (
     train_extra,
 )
 
+__all__ = ["add_parser", "cmd_export"]
+
 
 def add_parser(sub: SubParsers) -> None:
     export = sub.add_parser(

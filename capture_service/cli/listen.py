@@ -11,6 +11,8 @@ from capture_service.cli.common import (
     install_stop_handlers,
 )
 
+__all__ = ["add_parser", "cmd_listen"]
+
 
 def add_parser(sub: SubParsers) -> None:
     listen = sub.add_parser("listen", help="subscribe and print per-topic rate, latency and drops")

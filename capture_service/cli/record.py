@@ -20,6 +20,8 @@ from capture_service.cli.common import (
 from capture_service.errors import UserError
 from capture_service.fileio import check_writable
 
+__all__ = ["add_parser", "cmd_record"]
+
 
 def add_parser(sub: SubParsers) -> None:
     record = sub.add_parser(

@@ -13,6 +13,8 @@ from capture_service.cli.common import (
 )
 from capture_service.errors import UserError
 
+__all__ = ["add_parser", "cmd_replay"]
+
 
 def add_parser(sub: SubParsers) -> None:
     replay = sub.add_parser(

@@ -11,6 +11,8 @@ from capture_service.cli.common import (
     install_stop_handlers,
 )
 
+__all__ = ["add_parser", "cmd_router"]
+
 
 def add_parser(sub: SubParsers) -> None:
     router = sub.add_parser(

@@ -17,6 +17,8 @@ from capture_service.cli.common import (
 )
 from capture_service.errors import UserError
 
+__all__ = ["add_parser", "cmd_run"]
+
 
 def add_parser(sub: SubParsers) -> None:
     run = sub.add_parser(

@@ -11,6 +11,8 @@ from capture_service.cli.common import (
     add_zenoh_flags,
 )
 
+__all__ = ["add_parser", "cmd_status"]
+
 
 def add_parser(sub: SubParsers) -> None:
     status = sub.add_parser("status", help="ask a running service for its health")

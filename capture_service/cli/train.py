@@ -15,6 +15,8 @@ from capture_service.cli.common import (
 )
 from capture_service.errors import UserError
 
+__all__ = ["add_parser", "cmd_train"]
+
 
 def add_parser(sub: SubParsers) -> None:
     train = sub.add_parser(

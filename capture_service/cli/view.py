@@ -13,6 +13,8 @@ from capture_service.cli.common import (
 )
 from capture_service.errors import UserError
 
+__all__ = ["add_parser", "cmd_view"]
+
 
 def add_parser(sub: SubParsers) -> None:
     view = sub.add_parser(

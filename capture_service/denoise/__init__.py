@@ -4,6 +4,13 @@ filters. Never imports torch."""
 from pathlib import Path
 from typing import Final
 
+__all__ = [
+    "DEFAULT_ENGINE",
+    "GPU_PROVIDERS",
+    "MODELS_DIR",
+    "SHIPPED_MODEL",
+]
+
 
 def _models_dir() -> Path:
     """Where the shipped models are: inside the package when installed from a wheel

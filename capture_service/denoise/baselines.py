@@ -9,6 +9,8 @@ import numpy.typing as npt
 
 from capture_service.frames import check_z16
 
+__all__ = ["BilateralDenoiser", "MedianDenoiser", "masked_median"]
+
 
 class BilateralDenoiser:
     """OpenCV's bilateral filter on depth in metres, with holes kept out of it.

@@ -46,6 +46,20 @@ from capture_service.recording.device_repository import FILENAME as REPOSITORY
 from capture_service.recording.device_repository import read_repository, repository_intrinsics
 from capture_service.sources.mock.worlds import HELD_OUT_FAMILIES, HELD_OUT_NOISE, WorldRenderer
 
+__all__ = [
+    "SEQUENCE_FRAMES",
+    "TEST_SEED_BASE",
+    "TUNING_SEED_BASE",
+    "ModelSpec",
+    "card_metrics",
+    "combined_metrics",
+    "held_out_frames",
+    "read_real_frame",
+    "run",
+    "update_card",
+    "verdict",
+]
+
 log = logging.getLogger(__name__)
 
 TUNING_SEED_BASE = 2_500_000_000

@@ -10,6 +10,8 @@ from capture_service.denoise.baselines import BilateralDenoiser
 from capture_service.denoise.runtime import Denoiser
 from capture_service.denoise.stage import WORKER_NICE, DepthDenoiser
 
+__all__ = ["build_denoiser"]
+
 log = logging.getLogger(__name__)
 
 

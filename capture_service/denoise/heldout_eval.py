@@ -41,6 +41,38 @@ from capture_service.denoise.stage import DepthDenoiser, close_denoiser
 from capture_service.denoise.tuning import EdgeAwareMeanDenoiser, RealSenseDisparityChain
 from capture_service.sources.mock.worlds import TEST_FAMILIES, WorldRenderer
 
+__all__ = [
+    "BASELINES",
+    "FILTER_KINDS",
+    "MAX_EXTENSIONS",
+    "MOCK_TEST_NOISE",
+    "RATIOS",
+    "SDK_SPATIAL",
+    "SDK_TEMPORAL",
+    "SEQUENCE_FRAMES",
+    "TEMPORAL_BASELINES",
+    "TEST_NOISE",
+    "TEST_SEED_BASE",
+    "TUNING_SEED_BASE",
+    "Axis",
+    "Memo",
+    "Params",
+    "Raw",
+    "Scores",
+    "StaticView",
+    "Then",
+    "Tuned",
+    "checks",
+    "evaluate",
+    "markdown",
+    "plain",
+    "real_frames",
+    "score",
+    "sdk_temporal",
+    "tune_widening",
+    "views",
+]
+
 log = logging.getLogger(__name__)
 
 U16 = npt.NDArray[np.uint16]

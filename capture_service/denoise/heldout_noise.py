@@ -27,6 +27,13 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "SETTINGS",
+    "SHADOW_MAX_PX",
+    "StereoSetting",
+    "apply",
+]
+
 U16 = npt.NDArray[np.uint16]
 F32 = npt.NDArray[np.float32]
 

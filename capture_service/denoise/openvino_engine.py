@@ -32,6 +32,12 @@ import numpy.typing as npt
 
 from capture_service.errors import ModelError
 
+__all__ = [
+    "OpenVinoEngine",
+    "OpenVinoProgram",
+    "output_layer_inputs",
+]
+
 log = logging.getLogger(__name__)
 
 K = TypeVar("K")

@@ -26,6 +26,30 @@ from capture_service.frames import Intrinsics, check_z16
 from capture_service.recording.device_repository import parse_repository, repository_intrinsics
 from capture_service.shapes import check_shape
 
+__all__ = [
+    "EDGE_BAND_PX",
+    "EDGE_SPAN",
+    "FLYING_MM",
+    "NORMAL_LIMITS_DEG",
+    "PLANE_WINDOW_PX",
+    "SELECTION_RELATIVE_RMS",
+    "SELECTION_SIGMA_PX",
+    "ErrorAccumulator",
+    "EvalFrame",
+    "IntrinsicsLike",
+    "Reference",
+    "check_float_depth",
+    "d415_intrinsics",
+    "deproject",
+    "depth_edges",
+    "edge_band",
+    "focal_centre",
+    "normal_angles_deg",
+    "normals_from_depth",
+    "prepare_reference",
+    "real_frame_checks",
+]
+
 log = logging.getLogger(__name__)
 
 U16 = npt.NDArray[np.uint16]

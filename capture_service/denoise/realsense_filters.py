@@ -15,6 +15,11 @@ import numpy.typing as npt
 from capture_service.frames import check_z16
 from capture_service.sources.realsense.sdk import load_sdk
 
+__all__ = [
+    "RealSenseFilterDenoiser",
+    "SdkChain",
+]
+
 
 @dataclass
 class SdkChain:

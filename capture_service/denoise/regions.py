@@ -29,6 +29,16 @@ import numpy.typing as npt
 from capture_service.denoise.quality import FLYING_MM, edge_band
 from capture_service.shapes import check_shape
 
+__all__ = [
+    "BOOTSTRAP",
+    "INTERIOR_PX",
+    "REGIONS",
+    "Flicker",
+    "RegionScores",
+    "paired_ratio_ci",
+    "region_masks",
+]
+
 U16 = npt.NDArray[np.uint16]
 Mask = npt.NDArray[np.bool_]
 

@@ -60,6 +60,22 @@ from capture_service.denoise.tuning import (
     run_denoiser,
 )
 
+__all__ = [
+    "LABEL_H",
+    "RAW",
+    "REAL_HEADER",
+    "SYNTHETIC_HEADER",
+    "TILE_W",
+    "FigureFrame",
+    "Method",
+    "evaluate_real",
+    "evaluate_synthetic",
+    "figure",
+    "markdown",
+    "tuned_method",
+    "write_report",
+]
+
 log = logging.getLogger(__name__)
 
 U16 = npt.NDArray[np.uint16]

@@ -27,6 +27,17 @@ from capture_service.errors import ModelError
 from capture_service.frames import check_z16
 from capture_service.priority import lower_this_thread
 
+__all__ = [
+    "AUTO_CALLS",
+    "ENGINES",
+    "PRECISIONS",
+    "PROVIDERS",
+    "Denoiser",
+    "ModelCard",
+    "choose_providers",
+    "file_sha256",
+]
+
 if TYPE_CHECKING:
     from capture_service.denoise.openvino_engine import OpenVinoEngine
 

@@ -23,6 +23,16 @@ from capture_service.priority import lower_this_thread
 from capture_service.queues import NewestWins
 from capture_service.stats import percentile
 
+__all__ = [
+    "WORKER_NICE",
+    "DenoiseStage",
+    "DenoiseStats",
+    "DepthDenoiser",
+    "ErrorStats",
+    "PublishDenoised",
+    "close_denoiser",
+]
+
 log = logging.getLogger(__name__)
 
 WORKER_NICE = 10

@@ -24,6 +24,14 @@ from capture_service.config import DenoiserConfig
 from capture_service.denoise import SHIPPED_MODEL
 from capture_service.denoise.stage import WORKER_NICE
 
+__all__ = [
+    "BACKOFF_INITIAL_S",
+    "BACKOFF_MAX_S",
+    "HEALTHY_AFTER_S",
+    "WorkerSupervisor",
+    "worker_command",
+]
+
 log = logging.getLogger(__name__)
 
 BACKOFF_INITIAL_S = 1.0

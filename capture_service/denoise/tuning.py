@@ -36,6 +36,29 @@ from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser, S
 from capture_service.denoise.stage import DepthDenoiser, close_denoiser
 from capture_service.frames import check_z16
 
+__all__ = [
+    "D415_BASELINE_M",
+    "DEFAULT_GRIDS",
+    "DEPTH_SCALE_MM",
+    "MAKERS",
+    "EdgeAwareMeanDenoiser",
+    "Grid",
+    "Params",
+    "RealSenseDisparityChain",
+    "RealSenseSpatialDenoiser",
+    "RealSenseSpatialTemporalDenoiser",
+    "TunedFilter",
+    "grid_points",
+    "make_bilateral",
+    "make_edge_aware_mean",
+    "make_rs_spatial",
+    "make_rs_spatial_temporal",
+    "run_denoiser",
+    "sequences",
+    "tune",
+    "tune_defaults",
+]
+
 log = logging.getLogger(__name__)
 
 DEPTH_SCALE_MM = 0.001  # EvalFrame depth is millimetres

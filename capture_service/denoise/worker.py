@@ -41,6 +41,8 @@ from capture_service.transport.wire import (
     encode_image,
 )
 
+__all__ = ["CONNECT_WAIT_S", "DenoiseWorker", "open_when_reachable", "stop_with_parent"]
+
 log = logging.getLogger(__name__)
 
 # how long `capture-service denoise` keeps trying to reach its service or router by default

@@ -16,6 +16,8 @@ from typing import Any
 
 from capture_service.errors import UserError
 
+__all__ = ["MAX_REQUEST_BYTES", "ControlError", "StartRequest", "parse_start", "resolve_folder"]
+
 MAX_REQUEST_BYTES = 16 * 1024
 _KEYS = {"path": str, "duration_s": float, "every": int, "max_gb": float}
 _KINDS = {str: "a string", float: "a number", int: "a whole number"}

@@ -46,6 +46,29 @@ from capture_service.recording.format import (
     RecordingReader,
 )
 
+__all__ = [
+    "CALIBRATION_DIR",
+    "DATA",
+    "DATA_PARTIAL",
+    "EXTRINSICS_SUFFIX",
+    "FAMILY",
+    "MANIFEST",
+    "MANIFEST_FORMAT",
+    "NOISE",
+    "CameraModel",
+    "DDDSets",
+    "DatasetError",
+    "Layout",
+    "MultiViewDataset",
+    "RecordingSets",
+    "depth_to_mm",
+    "detect_layout",
+    "device_names",
+    "grey",
+    "read_extrinsics",
+    "recording_models",
+]
+
 F64 = npt.NDArray[np.float64]
 U16 = npt.NDArray[np.uint16]
 U8 = npt.NDArray[np.uint8]

@@ -21,6 +21,17 @@ from typing import Any
 from capture_service.errors import UserError
 from capture_service.frames import Intrinsics
 
+__all__ = [
+    "FILENAME",
+    "KEY",
+    "RESOLUTION",
+    "RepositoryError",
+    "parse_repository",
+    "read_repository",
+    "repository_intrinsics",
+    "repository_matrix",
+]
+
 FILENAME = "device_repository.json"
 # the mode of the loader's matrices, and their key in each device's "Depth Intrinsics" list
 RESOLUTION = (1280, 720)

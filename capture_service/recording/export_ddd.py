@@ -57,6 +57,13 @@ from capture_service.recording.device_repository import (
 )
 from capture_service.recording.format import PNG_PARAMS, lock_exclusive, now_iso
 
+__all__ = [
+    "DEFAULT_WORKERS",
+    "ExportError",
+    "ExportSummary",
+    "export_ddd",
+]
+
 # two encoders and two decoders keep a core each busy; more only queue for the disk
 DEFAULT_WORKERS = 4
 

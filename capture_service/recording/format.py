@@ -40,6 +40,29 @@ from capture_service.fileio import TMP_SUFFIX, fsync_dir, write_atomic
 from capture_service.frames import FrameSet
 from capture_service.stats import percentile
 
+__all__ = [
+    "CALIBRATION",
+    "CODECS",
+    "FORMAT",
+    "FORMAT_V1",
+    "FORMAT_V2",
+    "INDEX",
+    "PNG_PARAMS",
+    "SEGMENT",
+    "SESSION",
+    "ZSTD_LEVEL",
+    "ImageSet",
+    "RecordedSet",
+    "RecordingError",
+    "RecordingReader",
+    "RecordingWriter",
+    "decode_npy_zst",
+    "encode_image",
+    "lock_exclusive",
+    "now_iso",
+    "read_image",
+]
+
 FORMAT_V1 = "capture-service/recording/1"  # PNG images
 FORMAT_V2 = "capture-service/recording/2"  # zstd-compressed NPY images
 # recorder.codec -> the format a new recording of it is; a writer writes FORMAT by default

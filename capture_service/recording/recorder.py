@@ -23,6 +23,15 @@ from capture_service.priority import lower_this_thread
 from capture_service.queues import DropOldest
 from capture_service.recording.format import RecordingWriter
 
+__all__ = [
+    "FREE_SPACE_CHECK_S",
+    "MAX_QUEUE_BYTES",
+    "MIN_QUEUE_SETS",
+    "RECORDER_NICE",
+    "Recorder",
+    "queue_length",
+]
+
 log = logging.getLogger(__name__)
 
 # below capture (0), above the denoise workers (denoise.stage.WORKER_NICE, 10): the Linux

@@ -17,6 +17,17 @@ from typing import Literal
 
 from capture_service.frames import CameraInfo, Frame
 
+__all__ = [
+    "MAX_DRIFT",
+    "CameraReader",
+    "CameraSource",
+    "CameraState",
+    "DeviceLost",
+    "DeviceUnavailable",
+    "GlobalClock",
+    "SourceFinished",
+]
+
 log = logging.getLogger(__name__)
 
 MAX_DRIFT = 500e-6

@@ -30,6 +30,18 @@ from capture_service.frames import CameraInfo, ColorFrame, ColorInfo, Frame, Int
 from capture_service.recording.format import RecordedSet, RecordingError, RecordingReader
 from capture_service.sources.base import CameraSource, DeviceLost, SourceFinished
 
+__all__ = [
+    "DECODERS",
+    "MAX_GAP_NS",
+    "PREFETCH_SETS",
+    "ReplayCamera",
+    "ReplayConductor",
+    "camera_info_from_json",
+    "color_info_from_json",
+    "create_replay_sources",
+    "replay_config",
+]
+
 log = logging.getLogger(__name__)
 
 PREFETCH_SETS = 6

@@ -25,6 +25,8 @@ from capture_service.sources.mock.worlds import (
     WorldRenderer,
 )
 
+__all__ = ["TRAIN_SEED_BASE", "Batch", "WorldPool", "world_batch"]
+
 TRAIN_SEED_BASE = 1_000_000
 
 

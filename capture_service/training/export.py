@@ -16,6 +16,15 @@ from capture_service.errors import UserError
 from capture_service.fileio import write_atomic
 from capture_service.training.network import DenoiserNet, count_macs, count_parameters
 
+__all__ = [
+    "ARCHITECTURE",
+    "FORM_DESCRIPTIONS",
+    "OPSET",
+    "export_onnx",
+    "load_checkpoint",
+    "save_checkpoint",
+]
+
 OPSET = 17
 ARCHITECTURE = "partial-convolution U-Net (Sterzentsenko et al., ICCV 2019)"
 FORM_DESCRIPTIONS = {

@@ -29,6 +29,25 @@ from torch import Tensor
 
 from capture_service.training.splatting import deproject, forward_splat, normalise
 
+__all__ = [
+    "BERHU_C_FRACTION",
+    "CHARBONNIER_EPS",
+    "DEPTH_MAX_M",
+    "PHOTO_ALPHA",
+    "SSIM_C1",
+    "SSIM_C2",
+    "SSIM_WINDOW",
+    "SelfSupervisedLoss",
+    "berhu",
+    "charbonnier",
+    "normal_loss",
+    "normal_smoothness_loss",
+    "normals_from_depth",
+    "photometric_loss",
+    "ssim",
+    "ssim_loss",
+]
+
 CHARBONNIER_EPS = math.sqrt(0.2)  # the paper's code: sqrt(x² + 0.2) - sqrt(0.2)
 SSIM_C1 = 0.01**2  # (k1 L)², k1 = 0.01, dynamic range L = 1 (images in [0, 1]); Wang et al. 2004
 SSIM_C2 = 0.03**2  # (k2 L)², k2 = 0.03

@@ -43,6 +43,37 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+__all__ = [
+    "CHAIN_PASSES",
+    "CHAIN_RIM_LEVELS",
+    "CHAIN_SIGMA_PX",
+    "D415_FB_PER_WIDTH",
+    "FILTER_PASSES",
+    "FILTER_RADIUS",
+    "FILTER_RANGE",
+    "FORMS",
+    "GUARD_AGREE",
+    "GUARD_EDGE_SPAN",
+    "MULTIPLE",
+    "RESIDUAL_SCALE",
+    "DenoiserNet",
+    "Fuse",
+    "PartialBlock",
+    "PartialConv2d",
+    "PartialResidual",
+    "PartialUNet",
+    "classical_chain",
+    "count_macs",
+    "count_parameters",
+    "disparity_smooth",
+    "edge_aware_mean",
+    "edge_guard",
+    "erosions",
+    "masked_median3",
+    "neighbours",
+    "partial_conv2d",
+]
+
 MULTIPLE = 8  # three stride-2 stages
 FORMS = ("direct", "residual", "filtered", "chain", "guarded")
 RESIDUAL_SCALE = 0.02  # a correction output of 1 moves the depth by 2 % of the mean depth

@@ -27,6 +27,18 @@ from torch import Tensor
 
 from capture_service.shapes import check_shape
 
+__all__ = [
+    "MIN_DEPTH_M",
+    "deproject",
+    "forward_splat",
+    "fov_weights",
+    "normalise",
+    "project",
+    "splat",
+    "splat_view",
+    "transform",
+]
+
 MIN_DEPTH_M = 1e-3  # points nearer than this to (or behind) the target camera are dropped
 
 

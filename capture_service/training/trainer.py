@@ -37,6 +37,26 @@ from capture_service.training.data import Batch, WorldPool, world_batch
 from capture_service.training.export import load_checkpoint
 from capture_service.training.network import DenoiserNet
 
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "DEPTH_CLIP_M",
+    "EDGE_WEIGHT",
+    "FLYING_M",
+    "MODES",
+    "RIM_WEIGHT",
+    "VALIDATION_NOISE",
+    "VALIDATION_SEED_BASE",
+    "Progress",
+    "TrainSettings",
+    "Validation",
+    "cpu_has_bf16",
+    "loss_weights",
+    "self_supervised_step",
+    "supervised_loss",
+    "train",
+    "write_curve",
+]
+
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "capture-service/denoiser-checkpoint/1"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+__all__ = ["DEFAULT_PREFIX", "Keys", "denoiser_alive"]
+
 DEFAULT_PREFIX = "capture"
 
 

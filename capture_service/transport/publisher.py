@@ -16,6 +16,11 @@ from capture_service.transport.keys import Keys
 from capture_service.transport.shm import ShmPayloads
 from capture_service.transport.wire import encode_image
 
+__all__ = [
+    "RequestHandler",
+    "RigPublisher",
+]
+
 log = logging.getLogger(__name__)
 
 RequestHandler = Callable[[bytes], dict[str, Any]]  # a control request's payload -> its reply

@@ -17,6 +17,21 @@ import zenoh
 from capture_service.config import ZenohConfig
 from capture_service.errors import ConfigError
 
+__all__ = [
+    "ABSENT_OR_REFUSED",
+    "DEFAULT_ENDPOINT",
+    "UnreachableError",
+    "build_config",
+    "check_listen_ports",
+    "client_settings",
+    "config_value",
+    "endpoints",
+    "exposure_warnings",
+    "init_zenoh_logging",
+    "open_session",
+    "port_listened_on",
+]
+
 log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"

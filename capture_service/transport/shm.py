@@ -16,6 +16,8 @@ from typing import Any
 
 import zenoh.shm as zshm
 
+__all__ = ["MIN_SHM_BYTES", "ShmPayloads"]
+
 log = logging.getLogger(__name__)
 
 MIN_SHM_BYTES = 3072  # smaller payloads are cheaper to copy (Zenoh's own threshold)

@@ -13,6 +13,26 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "CHECKED_COLOR",
+    "FORMATS",
+    "MAX_DEPTH_SCALE",
+    "MAX_SIDE",
+    "REQUIRED",
+    "REQUIRED_DENOISED",
+    "REQUIRED_Z16",
+    "STAGES",
+    "STREAMS",
+    "WIRE_VERSION",
+    "ImageMessage",
+    "Rejections",
+    "WireFormatError",
+    "decode_attachment",
+    "decode_image",
+    "encode_image",
+    "image_format",
+]
+
 WIRE_VERSION = 1
 
 FORMATS: dict[str, tuple[np.dtype[Any], int]] = {

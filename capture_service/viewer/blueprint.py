@@ -7,6 +7,8 @@ from typing import Any
 
 from capture_service.viewer import paths
 
+__all__ = ["PLOTS", "rig_blueprint"]
+
 # the plots of `<rig>/stats/<plot>/...`, in the order shown
 PLOTS = {
     "fps": "frame rate (fps)",

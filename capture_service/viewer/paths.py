@@ -2,6 +2,20 @@
 
 from __future__ import annotations
 
+__all__ = [
+    "STAGES",
+    "TIME_CAPTURE",
+    "TIME_SET",
+    "camera",
+    "cloud",
+    "color",
+    "color_camera",
+    "depth",
+    "image",
+    "ir",
+    "stat",
+]
+
 TIME_CAPTURE = "capture_time"  # the set's rig-aligned capture time (t_sync_ns)
 TIME_SET = "set"  # the sync set id
 

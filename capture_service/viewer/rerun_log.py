@@ -31,6 +31,16 @@ from capture_service.viewer import paths
 from capture_service.viewer.blueprint import rig_blueprint
 from capture_service.viewer.sink import OpenedSink, SinkSpec, disable_analytics, open_sink
 
+__all__ = [
+    "APPLICATION_ID",
+    "GRPC_FLUSH_TIMEOUT_S",
+    "LOGGER_NICE",
+    "CameraFrame",
+    "LoggerCounters",
+    "RigLogger",
+    "backproject",
+]
+
 log = logging.getLogger(__name__)
 
 APPLICATION_ID = "capture-service"

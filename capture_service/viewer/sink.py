@@ -29,6 +29,28 @@ from typing import Any, Literal
 from capture_service.config import ViewerConfig
 from capture_service.errors import UserError
 
+__all__ = [
+    "DEFAULT_PORT",
+    "MODES",
+    "SPEC_HELP",
+    "STOP_TIMEOUT_S",
+    "Mode",
+    "OpenedSink",
+    "SinkSpec",
+    "check_writable",
+    "connect_url",
+    "disable_analytics",
+    "is_loopback",
+    "open_sink",
+    "parse_spec",
+    "port",
+    "reachable_host",
+    "spawn_viewer",
+    "spec_from_config",
+    "validate",
+    "viewer_executable",
+]
+
 log = logging.getLogger(__name__)
 
 Mode = Literal["none", "spawn", "connect", "serve", "save"]

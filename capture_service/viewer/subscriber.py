@@ -27,6 +27,15 @@ from capture_service.transport.wire import Rejections
 from capture_service.viewer.rerun_log import CameraFrame, RigLogger
 from capture_service.viewer.sink import SinkSpec
 
+__all__ = [
+    "SET_TIMEOUT_S",
+    "ZenohRigView",
+    "check_frameset",
+    "check_info",
+    "find_rig",
+    "view_service",
+]
+
 log = logging.getLogger(__name__)
 
 SET_TIMEOUT_S = 0.5  # a set still incomplete after this is logged with what came

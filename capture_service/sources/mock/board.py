@@ -37,6 +37,20 @@ from capture_service.sources.mock.render import (
 )
 from capture_service.sources.mock.scene import DOT_TEXTURE_SIZE, DOT_TEXTURE_SPAN, PROJECTOR_POS
 
+__all__ = [
+    "BACK",
+    "BLACK",
+    "CENTRE",
+    "SUPERSAMPLE",
+    "SWAY_HZ",
+    "SWAY_M",
+    "TEXELS_PER_SQUARE",
+    "TILT_DEG",
+    "TILT_HZ",
+    "WHITE",
+    "MockBoard",
+]
+
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 

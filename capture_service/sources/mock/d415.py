@@ -21,6 +21,18 @@ import numpy.typing as npt
 
 from capture_service.shapes import check_shape
 
+__all__ = [
+    "BASELINE_M",
+    "IR_NOISE_DN",
+    "MAX_Z_M",
+    "MIN_Z_M",
+    "POOL_SIZE",
+    "PRESETS",
+    "SUBPIXEL_STEPS",
+    "D415DepthModel",
+    "Preset",
+]
+
 F32 = npt.NDArray[np.float32]
 
 BASELINE_M = 0.055

@@ -23,6 +23,27 @@ from capture_service.sources.mock.scene import (
     dot_texture,
 )
 
+__all__ = [
+    "AMBIENT_IR",
+    "COLOR_GAIN",
+    "COLOR_GAMMA",
+    "COLOR_NOISE_DN",
+    "EMITTER_RANGE_M",
+    "IR_GAIN",
+    "NO_DOTS",
+    "NO_SURFACE",
+    "RGB_BANDS",
+    "RGB_READOUT_S",
+    "CameraRenderer",
+    "ColorRenderer",
+    "add_read_noise",
+    "emitter_falloff",
+    "ir_light",
+    "projected_dot",
+    "shape_table",
+    "to_millimetres",
+]
+
 F32 = npt.NDArray[np.float32]
 U16 = npt.NDArray[np.uint16]
 U8 = npt.NDArray[np.uint8]

@@ -42,6 +42,23 @@ from capture_service.sources.mock.render import (
 )
 from capture_service.sources.mock.scene import Scene
 
+__all__ = [
+    "DEPTH_SCALE",
+    "HOST_BACKLOG_NS",
+    "READOUT_NS",
+    "RENDER_BATCH",
+    "RENDER_WORKERS",
+    "START_LEAD_NS",
+    "TRIGGER_JITTER_NS",
+    "USB_BASE_NS",
+    "USB_JITTER_NS",
+    "MockCamera",
+    "MockColor",
+    "MockFrame",
+    "MockRig",
+    "create_mock_sources",
+]
+
 log = logging.getLogger(__name__)
 
 START_LEAD_NS = 200_000_000  # from the first camera connecting to the first trigger

@@ -20,6 +20,31 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "BALLOON_TINTS",
+    "BOXES",
+    "BOX_TINTS",
+    "DOT_TEXTURE_SIZE",
+    "DOT_TEXTURE_SPAN",
+    "FLOOR_TINT",
+    "GREY",
+    "PROJECTOR_POS",
+    "ROOM_MAX",
+    "ROOM_MIN",
+    "SHIRT_TINT",
+    "SKIN_TINT",
+    "TROUSERS_TINT",
+    "WALL_TINT",
+    "Capsule",
+    "Primitive",
+    "Scene",
+    "Sphere",
+    "Tint",
+    "dot_pattern",
+    "dot_texture",
+    "tint",
+]
+
 F32 = npt.NDArray[np.float32]
 
 ROOM_MIN = np.array([-2.6, -0.6, 0.0])  # the room's inner walls, floor and ceiling

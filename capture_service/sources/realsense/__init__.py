@@ -19,6 +19,14 @@ from capture_service.config import (
 from capture_service.sources.base import CameraSource
 from capture_service.sources.realsense.devices import ContextDirectory, DeviceDirectory
 
+__all__ = [
+    "ContextDirectory",
+    "DeviceDirectory",
+    "attached_rig_config",
+    "create_realsense_sources",
+    "rig_config_for",
+]
+
 log = logging.getLogger(__name__)
 
 

@@ -46,6 +46,12 @@ from capture_service.sources.realsense.devices import (
 )
 from capture_service.sources.realsense.sdk import load_sdk
 
+__all__ = [
+    "SYNC_MODES",
+    "RealSenseCamera",
+    "RealSensePlayback",
+]
+
 log = logging.getLogger(__name__)
 
 SYNC_MODES = {"none": 0, "master": 1, "slave": 2}  # the D415's inter_cam_sync_mode values

@@ -9,6 +9,22 @@ from typing import Any, Protocol
 
 from capture_service.sources.realsense.sdk import load_sdk
 
+__all__ = [
+    "ChangeCounter",
+    "ContextDirectory",
+    "DeviceDescription",
+    "DeviceDirectory",
+    "StreamMode",
+    "camera_info",
+    "color_sensor",
+    "describe",
+    "description_json",
+    "format_devices",
+    "list_devices",
+    "stereo_sensor",
+    "stream_modes",
+]
+
 log = logging.getLogger(__name__)
 
 # USB descriptors librealsense reports for a link slower than SuperSpeed

@@ -22,6 +22,8 @@ from capture_service.sources.realsense.devices import (
 )
 from capture_service.sources.realsense.sdk import load_sdk
 
+__all__ = ["RawRecording", "record_raw"]
+
 log = logging.getLogger(__name__)
 
 

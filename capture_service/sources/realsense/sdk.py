@@ -14,6 +14,8 @@ from types import ModuleType
 
 from capture_service.errors import UserError
 
+__all__ = ["RealSenseUnavailable", "load_sdk", "sdk_version"]
+
 log = logging.getLogger(__name__)
 
 

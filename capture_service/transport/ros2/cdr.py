@@ -15,6 +15,17 @@ import numpy.typing as npt
 
 from capture_service.frames import Intrinsics
 
+__all__ = [
+    "CDR_LE",
+    "CdrWriter",
+    "Transform",
+    "camera_info_cdr",
+    "distortion",
+    "image_cdr",
+    "quaternion",
+    "tf_message_cdr",
+]
+
 log = logging.getLogger(__name__)
 
 

@@ -10,6 +10,40 @@ from dataclasses import dataclass
 
 import xxhash
 
+__all__ = [
+    "ADMIN_SPACE",
+    "BEST_EFFORT",
+    "CAMERA_INFO",
+    "IMAGE",
+    "IMAGE_QOS",
+    "INFO_QOS",
+    "KEEP_ALL",
+    "KEEP_LAST",
+    "NODE_NAME",
+    "RELIABLE",
+    "TF_MESSAGE",
+    "TF_STATIC_QOS",
+    "TOPICS",
+    "TOPIC_COLOR",
+    "TOPIC_COLOR_INFO",
+    "TOPIC_DENOISED",
+    "TOPIC_DEPTH",
+    "TOPIC_INFO",
+    "TOPIC_IR",
+    "TOPIC_TF_STATIC",
+    "TRANSIENT_LOCAL",
+    "VOLATILE",
+    "Qos",
+    "RosType",
+    "attachment",
+    "gid_of",
+    "mangle",
+    "node_token",
+    "publisher_token",
+    "ros_name",
+    "topic_keyexpr",
+]
+
 log = logging.getLogger(__name__)
 
 NODE_NAME = "capture_service"

@@ -53,6 +53,10 @@ from capture_service.transport.ros2.names import (
 )
 from capture_service.transport.shm import ShmPayloads
 
+__all__ = [
+    "Ros2Publisher",
+]
+
 log = logging.getLogger(__name__)
 
 

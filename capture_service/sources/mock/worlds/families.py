@@ -11,6 +11,19 @@ import numpy.typing as npt
 
 from capture_service.sources.mock.worlds.table import WorldBuilder
 
+__all__ = [
+    "FAMILIES",
+    "HELD_OUT_FAMILIES",
+    "TEST_FAMILIES",
+    "TRAIN_FAMILIES",
+    "VALIDATION_FAMILIES",
+    "WorldFn",
+    "clutter_room",
+    "corridor",
+    "structures",
+    "tabletop",
+]
+
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 U16 = npt.NDArray[np.uint16]

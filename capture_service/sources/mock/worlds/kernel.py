@@ -26,6 +26,10 @@ from capture_service.sources.mock.worlds.table import (
     TEXTURE_SEED,
 )
 
+__all__ = [
+    "cast_world",
+]
+
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 U16 = npt.NDArray[np.uint16]

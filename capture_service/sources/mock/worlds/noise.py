@@ -11,6 +11,13 @@ import numpy.typing as npt
 
 from capture_service.sources.mock.d415 import PRESETS, Preset
 
+__all__ = [
+    "HELD_OUT_NOISE",
+    "NOISE",
+    "TRAIN_NOISE",
+    "Lighting",
+]
+
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 U16 = npt.NDArray[np.uint16]

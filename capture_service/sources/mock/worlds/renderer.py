@@ -28,6 +28,8 @@ from capture_service.sources.mock.worlds.families import FAMILIES
 from capture_service.sources.mock.worlds.kernel import cast_world
 from capture_service.sources.mock.worlds.noise import NOISE
 
+__all__ = ["CleanView", "WorldRenderer", "warm_up"]
+
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 U16 = npt.NDArray[np.uint16]

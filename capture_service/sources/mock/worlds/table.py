@@ -8,6 +8,22 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "ALBEDO",
+    "BOX",
+    "CENTRE",
+    "CYLINDER",
+    "HALF",
+    "KIND",
+    "ROOM",
+    "ROTATION",
+    "ROW",
+    "SPHERE",
+    "TEXTURE_SCALE",
+    "TEXTURE_SEED",
+    "WorldBuilder",
+]
+
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 U16 = npt.NDArray[np.uint16]
