@@ -13,9 +13,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from capture_service import __version__
 from capture_service.config import ServiceConfig, dump_config
@@ -27,7 +28,7 @@ from capture_service.health import RigHealth, Ros2Status, ServiceStatus
 from capture_service.queues import DropOldest
 from capture_service.recording.controller import RecordingController
 from capture_service.sources import CameraReader, create_sources
-from capture_service.sources.base import CameraState
+from capture_service.sources.base import CameraSource, CameraState
 from capture_service.sync import SyncAssembler, SyncMonitor
 from capture_service.systemd import Notifier
 from capture_service.transport.keys import Keys
@@ -51,6 +52,14 @@ from capture_service.viewer.sink import SinkSpec, spec_from_config
 __all__ = [
     "CaptureService",
 ]
+
+if TYPE_CHECKING:  # imported where they are used: each only with its feature on
+    import zenoh
+
+    from capture_service.denoise.supervisor import WorkerSupervisor
+    from capture_service.metrics import MetricsServer
+    from capture_service.transport.ros2 import Ros2Publisher
+    from capture_service.viewer.rerun_log import RigLogger
 
 log = logging.getLogger(__name__)
 
@@ -90,23 +99,24 @@ class CaptureService:
         self._camera_configs = {c.name: c for c in config.cameras}
         self._threads: list[threading.Thread] = []
         self.readers: list[CameraReader] = []
-        self.session: Any = None
+        self.session: zenoh.Session | None = None
         self.publisher: RigPublisher | None = None
         self.denoise: DenoiseStage | None = None
         self.recording = RecordingController(
             config, running=lambda: not self._stop.is_set() and self.publisher is not None
         )
-        self.metrics: Any = None  # a metrics.MetricsServer with metrics.port set
+        self.metrics: MetricsServer | None = None  # with metrics.port set
         # a denoise.supervisor.WorkerSupervisor with denoiser.isolation process
-        self.denoise_supervisor: Any = None
+        self.denoise_supervisor: WorkerSupervisor | None = None
         # with the worker in a process: its denoised frames, subscribed to for the viewer
-        self._worker_output: Any = None
-        self._worker_ir: dict[str, Any] = {}  # camera -> IR of the newest set (cloud colours)
+        self._worker_output: zenoh.Subscriber[None] | None = None
+        # camera -> IR of the newest set (cloud colours)
+        self._worker_ir: dict[str, npt.NDArray[np.uint8]] = {}
         self._worker_rejections = Rejections(log, "the viewer feed of the denoise worker")
-        self.ros2: Any = None  # transport.ros2.Ros2Publisher with ros2.enabled
+        self.ros2: Ros2Publisher | None = None  # with ros2.enabled
         self._ros2_errors = 0
         self.systemd = Notifier()
-        self.viewer: Any = None  # a viewer.rerun_log.RigLogger while logging to Rerun
+        self.viewer: RigLogger | None = None  # while logging to Rerun
         self.viewer_status: dict[str, Any] | None = None
         self.assembler = SyncAssembler(
             [c.name for c in config.cameras],
@@ -158,10 +168,10 @@ class CaptureService:
             )
             undo.callback(self._closer("publisher"))
             if self.config.ros2.enabled:
-                self._start_ros2(infos, denoised=denoiser is not None or isolated)
+                self._start_ros2(session, infos, denoised=denoiser is not None or isolated)
                 undo.callback(self._closer("ros2"))
             if worker_endpoint is not None:
-                self._start_worker(worker_endpoint)
+                self._start_worker(session, worker_endpoint)
                 undo.callback(self._closer("denoise_supervisor"))
                 undo.callback(self._close_worker_output)
             if denoiser is not None:
@@ -205,20 +215,20 @@ class CaptureService:
 
         return close
 
-    def _start_ros2(self, infos: list[CameraInfo], denoised: bool) -> None:
+    def _start_ros2(self, session: zenoh.Session, infos: list[CameraInfo], denoised: bool) -> None:
         from capture_service.transport.ros2 import Ros2Publisher
 
         r = self.config.ros2
         assert self.publisher is not None
         try:
             self.ros2 = Ros2Publisher(
-                self.session, self.config.rig, infos, domain_id=r.domain_id, denoised=denoised,
+                session, self.config.rig, infos, domain_id=r.domain_id, denoised=denoised,
                 topics=set(r.topics), shm=self.publisher.shm,
             )  # fmt: skip
         except ValueError as exc:  # camera names that collide as ROS names
             raise ConfigError(f"ros2: {exc}") from None
 
-    def _start_worker(self, endpoint: str) -> None:
+    def _start_worker(self, session: zenoh.Session, endpoint: str) -> None:
         """The denoise worker as a supervised child process that joins the service at
         `endpoint`; the viewer and ROS 2 get its frames over Zenoh."""
         from capture_service.denoise.supervisor import WorkerSupervisor, worker_command
@@ -226,11 +236,11 @@ class CaptureService:
         argv = worker_command(self.config.denoiser, endpoint, self.keys.prefix, self.keys.rig)
         self.denoise_supervisor = WorkerSupervisor(argv)
         if self.viewer is not None or self.ros2 is not None:
-            self._worker_output = self.session.declare_subscriber(
+            self._worker_output = session.declare_subscriber(
                 self.keys.depth("*", "denoised"), self._on_worker_denoised
             )
 
-    def _start_viewer(self, sources: list[Any], denoised: bool) -> None:
+    def _start_viewer(self, sources: list[CameraSource], denoised: bool) -> None:
         # imported here: rerun loads only when a viewer is asked for
         from capture_service.viewer.rerun_log import RigLogger
 
@@ -251,7 +261,7 @@ class CaptureService:
             self.viewer = None
 
     @staticmethod
-    def _initial_info(source: Any) -> CameraInfo:
+    def _initial_info(source: CameraSource) -> CameraInfo:
         info = getattr(source, "info", None)
         if not isinstance(info, CameraInfo):
             raise TypeError(f"source {source.name} has no CameraInfo before connecting")
@@ -484,7 +494,7 @@ class CaptureService:
                     self._worker_ir.update((name, f.ir) for name, f in item.frames.items())
 
     def _publish_denoised(
-        self, frame: Frame, depth: Any, set_id: int, t_sync_ns: int, t_ms: float
+        self, frame: Frame, depth: npt.NDArray[np.uint16], set_id: int, t_sync_ns: int, t_ms: float
     ) -> None:
         pub, stage = self.publisher, self.denoise
         if pub is not None and stage is not None:
@@ -495,7 +505,7 @@ class CaptureService:
         if viewer is not None:
             viewer.submit_denoised(frame, depth, set_id, t_sync_ns, t_ms)
 
-    def _on_worker_denoised(self, sample: Any) -> None:
+    def _on_worker_denoised(self, sample: zenoh.Sample) -> None:
         """A denoised frame of the supervised worker (Zenoh's thread): to ROS 2 and the viewer,
         as the in-thread stage hands over its own (`_publish_denoised`). What does not decode
         is skipped and counted."""
@@ -532,7 +542,7 @@ class CaptureService:
             self._worker_output.undeclare()
             self._worker_output = None
 
-    def _to_ros2(self, publish: Any, *args: Any) -> None:
+    def _to_ros2(self, publish: Callable[..., object], *args: Any) -> None:
         """A ROS 2 message that fails is counted and logged once; the native topics go on."""
         try:
             publish(*args)
