@@ -17,7 +17,7 @@ import logging
 import math
 import re
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -143,6 +143,11 @@ def read_real_frame(path: Path) -> tuple[np.ndarray, Intrinsics]:
     return depth, repository_intrinsics(repository, device, width, height)
 
 
+def _shared(denoiser: DepthDenoiser) -> Callable[[], DepthDenoiser]:
+    """A maker that hands out one loaded model (stateless) instead of building a new one."""
+    return lambda: denoiser
+
+
 def combined_metrics(groups: list[dict[str, Any]], name: str) -> dict[str, float]:
     """One method's pixel-weighted MAE, RMSE, mean normal angle and flying share over all
     groups."""
@@ -225,9 +230,10 @@ def run(
     """Tune the filters, score everything on the held-out test split and the real frames,
     write `<stem>.json`, `.md` and `.png` into `out_dir`; return the results."""
     started = time.perf_counter()
-    run_by = {  # loading each model first also fails early, before the long part
-        m.name: m.load().providers for m in models
-    }
+    # each model loads (and compiles) once, before the long part, so a bad one fails early; a
+    # network keeps no state from one frame to the next, so every group can share it
+    loaded = {m.name: m.load() for m in models}
+    run_by = {name: denoiser.providers for name, denoiser in loaded.items()}
     tuned: dict[str, Any] = {}
     tuning: list[EvalFrame] = []
     if filters:
@@ -237,7 +243,12 @@ def run(
         tuned = tune_defaults(tuning, names=filters, grids=grids)
     methods = [RAW, *(tuned_method(t) for t in tuned.values())]
     methods += [
-        Method(m.name, "model", m.load, {"model": m.path.name, "run_by": ", ".join(run_by[m.name])})
+        Method(
+            m.name,
+            "model",
+            _shared(loaded[m.name]),
+            {"model": m.path.name, "run_by": ", ".join(run_by[m.name])},
+        )
         for m in models
     ]
     log.info("rendering the test split")
