@@ -70,6 +70,9 @@ class ServiceProcess:
             try:
                 self.proc.wait(15)
             except subprocess.TimeoutExpired:
+                # it hangs: its threads' stacks into the log (faulthandler), then the kill
+                self.proc.send_signal(signal.SIGUSR1)
+                time.sleep(2)
                 self.proc.kill()
                 self.proc.wait(5)
         self._log.close()

@@ -4,8 +4,10 @@ subparser; handlers stay thin, the work lives in the package."""
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import os
+import signal
 import sys
 import traceback
 from collections.abc import Sequence
@@ -68,6 +70,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # the Rust libraries' loggers (Zenoh, Rerun) colour their lines unless told not to:
         # none of that in log files and pipes
         os.environ.setdefault("NO_COLOR", "1")
+    if hasattr(signal, "SIGUSR1"):
+        # a process that hangs says where: `kill -USR1 PID` prints every thread's stack
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     # --debug anywhere on the line, before or after the command (not after a bare "--")

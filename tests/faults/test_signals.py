@@ -40,3 +40,18 @@ def test_a_signal_during_recording_leaves_only_complete_sets(service_process, tm
     # what the recorder said it wrote is what the index lists: the queue was written out
     written = re.findall(r"'sets_written': (\d+)", out)
     assert written and int(written[-1]) == len(sets)
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on(service_process):
+    """What an operator (and a test that finds the service hung) asks of a process that does
+    not stop: where each thread is. The service keeps running and still stops cleanly."""
+    service = service_process("run", "--no-denoise", "--duration", "60", "--listen", endpoint(free_port()))  # fmt: skip
+    assert wait_until(lambda: "publishing under" in service.output, 60), service.output[-2000:]
+    service.proc.send_signal(signal.SIGUSR1)
+    # the dispatch thread's frames are among them (the dump is written a thread at a time)
+    assert wait_until(lambda: "in _dispatch" in service.output, 10), service.output[-3000:]
+    out = service.output
+    assert re.search(r"Thread 0x[0-9a-f]+ \(most recent call first\)", out), out[-2000:]
+    assert service.proc.poll() is None
+    service.proc.send_signal(signal.SIGINT)
+    assert service.proc.wait(30) == 0, service.output[-2000:]
