@@ -16,6 +16,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -32,7 +33,11 @@ def time_to_publishing(cache_dir: str) -> float:
         assert proc.stderr is not None
         for line in proc.stderr:
             if "publishing under" in line:
-                return time.perf_counter() - t0
+                elapsed = time.perf_counter() - t0
+                # keep reading: a full pipe would block the service's logging, and with it
+                # its shutdown
+                threading.Thread(target=proc.stderr.read, daemon=True).start()
+                return elapsed
         raise RuntimeError("the service ended before publishing")
     finally:
         proc.terminate()

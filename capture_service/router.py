@@ -29,6 +29,7 @@ import zenoh
 from capture_service.config import ZenohConfig
 from capture_service.errors import ConfigError
 from capture_service.transport.session import build_config, config_value, endpoints, open_session
+from capture_service.waiting import wait_handling_signals
 
 __all__ = ["check_router_config", "run_router"]
 
@@ -95,7 +96,7 @@ def run_router(
             )
             if ready is not None:
                 ready()
-            stop.wait()
+            wait_handling_signals(stop)
         finally:
             links.undeclare()
     finally:

@@ -48,6 +48,7 @@ from capture_service.transport.wire import (
     decode_image,
 )
 from capture_service.viewer.sink import SinkSpec, spec_from_config
+from capture_service.waiting import wait_handling_signals
 
 __all__ = [
     "CaptureService",
@@ -268,8 +269,9 @@ class CaptureService:
         return info
 
     def wait(self, duration_s: float | None = None) -> None:
-        """Block until `stop()` (or a signal) or until `duration_s` has passed."""
-        self._stop.wait(duration_s)
+        """Block until `stop()` (or a signal) or until `duration_s` has passed; signal
+        handlers run meanwhile (see waiting.py)."""
+        wait_handling_signals(self._stop, duration_s)
 
     def stop(self) -> None:
         """Ask the service to stop; `close()` does the work. Signal-handler safe."""

@@ -18,6 +18,7 @@ from capture_service.cli.common import (
     log,
 )
 from capture_service.errors import UserError
+from capture_service.waiting import wait_handling_signals
 
 __all__ = ["add_parser", "cmd_denoise"]
 
@@ -99,7 +100,7 @@ def cmd_denoise(args: argparse.Namespace) -> int:
     worker = DenoiseWorker(session, denoiser, prefix=args.prefix, rig=args.rig)
     log.info("denoising %s/%s/*/depth/raw with %s", args.prefix, args.rig, denoiser.model_id)
     try:
-        stopped.wait(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        wait_handling_signals(stopped, None if deadline is None else max(0.0, deadline - time.monotonic()))  # fmt: skip
     finally:
         worker.close()
         session.close()

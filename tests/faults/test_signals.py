@@ -6,6 +6,10 @@ from __future__ import annotations
 
 import re
 import signal
+import subprocess
+import sys
+import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -55,3 +59,44 @@ def test_sigusr1_prints_every_threads_stack_and_the_service_goes_on(service_proc
     assert service.proc.poll() is None
     service.proc.send_signal(signal.SIGINT)
     assert service.proc.wait(30) == 0, service.output[-2000:]
+
+
+def test_a_signal_that_reaches_another_thread_still_stops_the_service_at_once(tmp_path: Path):
+    """The kernel may hand SIGINT to any thread that does not block it (Zenoh's, the render
+    workers). Here the main thread blocks it, so it always lands elsewhere: the service must
+    still stop within a second, not when its --duration of a minute is over."""
+    script = tmp_path / "blocked_main.py"
+    script.write_text(
+        textwrap.dedent(f"""
+        import signal, sys, time
+        from capture_service.config import default_mock_config
+        from capture_service.service import CaptureService
+
+        config = default_mock_config(2)
+        config.denoiser.enabled = False
+        service = CaptureService(config, listen=["{endpoint(free_port())}"])
+        signal.signal(signal.SIGINT, lambda signum, frame: service.stop())
+        service.start()
+        signal.pthread_sigmask(signal.SIG_BLOCK, {{signal.SIGINT}})  # threads started above keep it
+        print("waiting", flush=True)
+        t0 = time.monotonic()
+        service.wait(60)
+        print(f"stopped after {{time.monotonic() - t0:.2f}} s", flush=True)
+        service.close()
+    """)
+    )
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "waiting"
+        time.sleep(1.0)
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        line = proc.stdout.readline()
+        took = time.monotonic() - sent
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert line.startswith("stopped after"), line
+    assert took < 2.0, f"the signal waited {took:.1f} s for the main thread"
