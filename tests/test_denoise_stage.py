@@ -92,7 +92,7 @@ def test_service_publishes_denoised_depth_beside_raw(tmp_path, service_process, 
         collector = Collector(client, "capture/mock/**", keep_every=1)
         # long enough for status messages after the first denoised frames on a slow host
         # (onnxruntime: one 640x360 call took 0.8 s on one thread of this 2-core machine)
-        service = service_process("run", "--config", str(cfg), "--duration", "12")
+        service = service_process("run", "--config", str(cfg), "--duration", "16")
         assert service.wait(60) == 0, service.output[-3000:]
         time.sleep(0.5)
         collector.stop()

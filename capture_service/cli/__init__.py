@@ -4,6 +4,7 @@ subparser; handlers stay thin, the work lives in the package."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import faulthandler
 import logging
 import os
@@ -72,7 +73,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.environ.setdefault("NO_COLOR", "1")
     if hasattr(signal, "SIGUSR1"):
         # a process that hangs says where: `kill -USR1 PID` prints every thread's stack
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
+        # not where stderr is no file (a program calling main() captures it)
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     # --debug anywhere on the line, before or after the command (not after a bare "--")
