@@ -67,15 +67,15 @@ def one_run(
         time.sleep(2.0)  # warm-up: clocks settle, render workers fill
 
         def counts() -> dict[str, Any]:
-            stats = service.denoise.stats if service.denoise is not None else None
+            den = service.denoise.status() if service.denoise is not None else {}
             return {
                 "published": {c: m.published for c, m in service.health.cameras.items()},
                 "dropped": service.health.sets_dropped,
                 "written": rec.written if rec else 0,
                 "rec_dropped": rec.dropped if rec else 0,
                 "bytes": rec.bytes if rec else 0,
-                "denoised": stats.sets_done if stats else 0,
-                "denoise_skipped": stats.skipped if stats else 0,
+                "denoised": den.get("sets_done", 0),
+                "denoise_skipped": den.get("skipped", 0),
             }
 
         before = counts()

@@ -135,9 +135,8 @@ class DenoiserStatus(_Section):
     skipped: int | None = None
     errors: int | None = None
     latency_ms_p50: float | None = None
-    error_vs_truth: dict[str, dict[str, float | None]] | None = (
-        None  # raw, denoised: mae_mm, rmse_mm
-    )
+    # raw and denoised: mae_mm, rmse_mm
+    error_vs_truth: dict[str, dict[str, float | None]] | None = None
     isolation: str | None = None
     worker: dict[str, Any] | None = None
 

@@ -167,24 +167,24 @@ class CaptureService:
                 record_control=(self.recording.remote_start, self.recording.remote_stop),
                 shm_pool_bytes=self._shm_pool_bytes(),
             )
-            undo.callback(self._closer("publisher"))
+            undo.callback(self._close_part, "publisher")
             if self.config.ros2.enabled:
                 self._start_ros2(session, infos, denoised=denoiser is not None or isolated)
-                undo.callback(self._closer("ros2"))
+                undo.callback(self._close_part, "ros2")
             if worker_endpoint is not None:
                 self._start_worker(session, worker_endpoint)
-                undo.callback(self._closer("denoise_supervisor"))
+                undo.callback(self._close_part, "denoise_supervisor")
                 undo.callback(self._close_worker_output)
             if denoiser is not None:
                 self.denoise = DenoiseStage(denoiser, self._publish_denoised, workers=dcfg.workers)
-                undo.callback(self._closer("denoise"))
+                undo.callback(self._close_part, "denoise")
             self.recording.open(infos)
             undo.callback(self.recording.close)
             if (port := self.config.metrics.port) is not None:
                 from capture_service.metrics import MetricsServer
 
                 self.metrics = MetricsServer(self.status, port, self.config.metrics.bind)
-                undo.callback(self._closer("metrics"))
+                undo.callback(self._close_part, "metrics")
             undo.pop_all()  # every part is open: they stay so until close()
         self.health.start()
         self.readers = [CameraReader(s, self._on_frame, self._on_state) for s in sources]
@@ -205,16 +205,13 @@ class CaptureService:
             endpoints,
         )
 
-    def _closer(self, attr: str) -> Callable[[], None]:
-        """Undo for one part of start(): close it and forget it, so close() skips it."""
-
-        def close() -> None:
-            part = getattr(self, attr)
-            setattr(self, attr, None)
-            if part is not None:
-                part.close()
-
-        return close
+    def _close_part(self, attr: str) -> None:
+        """Close the part held in `attr` and forget it, so that a second close skips it (the
+        undo of a failed start, and close())."""
+        part = getattr(self, attr)
+        setattr(self, attr, None)
+        if part is not None:
+            part.close()
 
     def _start_ros2(self, session: zenoh.Session, infos: list[CameraInfo], denoised: bool) -> None:
         from capture_service.transport.ros2 import Ros2Publisher
@@ -301,15 +298,8 @@ class CaptureService:
         self._close_viewer()
         # the logger's final counters (after its queue was drained), for callers and benchmarks
         self.viewer_status = viewer.status() if viewer is not None else None
-        if self.metrics is not None:
-            self.metrics.close()
-            self.metrics = None
-        if self.ros2 is not None:
-            self.ros2.close()
-            self.ros2 = None
-        if self.publisher is not None:
-            self.publisher.close()
-            self.publisher = None
+        for part in ("metrics", "ros2", "publisher"):
+            self._close_part(part)
         if self.session is not None and not self.session.is_closed():
             self.session.close()
         self.systemd.close()

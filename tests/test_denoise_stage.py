@@ -43,8 +43,8 @@ def test_a_slow_denoiser_skips_old_sets_and_never_queues():
     finally:
         stage.close()
     sets_done = sorted({s for s, _ in done})
-    assert stage.stats.sets_in == 60
-    assert stage.stats.skipped > 30
+    assert stage.status()["sets_in"] == 60
+    assert stage.status()["skipped"] > 30
     assert 59 in sets_done  # the newest set is always served
     assert all(len([1 for s, _ in done if s == k]) == 2 for k in sets_done)  # whole sets
 

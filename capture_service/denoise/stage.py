@@ -84,10 +84,8 @@ class ErrorStats:
 
 @dataclass
 class DenoiseStats:
-    sets_in: int = 0
     sets_done: int = 0
     frames_done: int = 0
-    skipped: int = 0
     errors: int = 0
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
     raw_error: ErrorStats = field(default_factory=ErrorStats)
@@ -111,10 +109,7 @@ class DenoiseStage:
 
     def submit(self, fs: FrameSet) -> None:
         """Offer the newest set (never blocks). An older set still waiting is skipped."""
-        replaced = self._newest.offer("rig", fs)
-        with self._stats_lock:
-            self.stats.sets_in += 1
-            self.stats.skipped += replaced
+        self._newest.offer("rig", fs)  # counts what was offered and what it skipped
 
     def close(self, timeout_s: float = 10.0) -> None:
         self._newest.close()
@@ -161,8 +156,8 @@ class DenoiseStage:
         with self._stats_lock:
             st = self.stats
             counts = {
-                "sets_in": st.sets_in, "sets_done": st.sets_done, "frames_done": st.frames_done,
-                "skipped": st.skipped, "errors": st.errors,
+                "sets_in": self._newest.offered, "sets_done": st.sets_done,
+                "frames_done": st.frames_done, "skipped": self._newest.skipped, "errors": st.errors,
             }  # fmt: skip
             latency = list(st.latency_ms)
             error_vs_truth = {"raw": st.raw_error.summary(), "denoised": st.denoised_error.summary()}  # fmt: skip
