@@ -31,7 +31,6 @@ __all__ = [
     "CAMERA_CLASSES",
     "COLOR_MODES",
     "KEY_CHUNK",
-    "REALSENSE_DEVICES",
     "REALSENSE_MODES",
     "CameraConfig",
     "ColorConfig",
@@ -334,7 +333,6 @@ CAMERA_CLASSES: dict[str, type[_CameraBase]] = {
 }
 # the cameras librealsense opens: attached, or played from its recording
 RealSenseDeviceConfig = RealSenseCameraConfig | RealSensePlaybackCameraConfig
-REALSENSE_DEVICES = (RealSenseCameraConfig, RealSensePlaybackCameraConfig)
 
 
 class MockRigConfig(_Model):
@@ -701,7 +699,7 @@ def _check_files(config: ServiceConfig, root: yaml.Node | None, source: str) -> 
         ),
     ]
     for i, cam in enumerate(config.cameras):
-        if isinstance(cam, REALSENSE_DEVICES):
+        if isinstance(cam, RealSenseDeviceConfig):
             named.append((("cameras", i, "realsense", "advanced_json"), cam.realsense.advanced_json))  # fmt: skip
             named.append((("cameras", i, "realsense", "file"), cam.realsense.file))
     folder = config.replay.recording
@@ -735,7 +733,7 @@ def _resolve_paths(config: ServiceConfig, base_dir: Path) -> None:
     if config.viewer.mode == "save" and config.viewer.target:
         config.viewer.target = str(fix(Path(config.viewer.target)))
     for cam in config.cameras:
-        if isinstance(cam, REALSENSE_DEVICES):
+        if isinstance(cam, RealSenseDeviceConfig):
             cam.realsense.advanced_json = fix(cam.realsense.advanced_json)
             cam.realsense.file = fix(cam.realsense.file)
     config.denoiser.model = fix(config.denoiser.model)
