@@ -17,6 +17,7 @@ from capture_service.sources.mock.worlds import (
     SPHERE,
     TRAIN_FAMILIES,
     TRAIN_NOISE,
+    VALIDATION_NOISE,
     WorldBuilder,
     WorldRenderer,
 )
@@ -39,8 +40,9 @@ def renderer() -> WorldRenderer:
 def test_the_splits_are_disjoint_and_cover_every_family():
     assert not set(TRAIN_FAMILIES) & set(HELD_OUT_FAMILIES)
     assert set(TRAIN_FAMILIES) | set(HELD_OUT_FAMILIES) == set(FAMILIES)
-    assert not set(TRAIN_NOISE) & set(HELD_OUT_NOISE)
-    assert set(TRAIN_NOISE) | set(HELD_OUT_NOISE) == set(NOISE)
+    splits = [set(TRAIN_NOISE), set(VALIDATION_NOISE), set(HELD_OUT_NOISE)]
+    assert sum(len(s) for s in splits) == len(set.union(*splits))  # disjoint
+    assert set.union(*splits) == set(NOISE)
 
 
 @pytest.mark.parametrize(

@@ -5,7 +5,8 @@ from families of scenes (rooms with clutter; stairs, shelves, slanted boards and
 table tops at arm's length; long corridors; and the mock rig's own room), and render it
 through the rig's cameras with the D415 model, whose parameters are drawn per sample from
 named noise settings. Training uses some families and settings; evaluation keeps others that
-training never sees (`TRAIN_FAMILIES`, `HELD_OUT_FAMILIES`, `TRAIN_NOISE`, `HELD_OUT_NOISE`).
+training never sees (`TRAIN_FAMILIES`, `HELD_OUT_FAMILIES`, `TRAIN_NOISE`, `HELD_OUT_NOISE`;
+designs are chosen on `VALIDATION_FAMILIES` under `VALIDATION_NOISE` and the training noise).
 
 A world is a table of primitives (oriented boxes, capped cylinders, spheres, and the room: a
 box seen from inside), ray-cast in one compiled pass per camera. Texture is a function of the
@@ -30,13 +31,20 @@ from capture_service.sources.mock.worlds.families import (
     structures,
     tabletop,
 )
-from capture_service.sources.mock.worlds.noise import HELD_OUT_NOISE, NOISE, TRAIN_NOISE, Lighting
+from capture_service.sources.mock.worlds.noise import (
+    HELD_OUT_NOISE,
+    NOISE,
+    TRAIN_NOISE,
+    VALIDATION_NOISE,
+    Lighting,
+)
 from capture_service.sources.mock.worlds.renderer import CleanView, WorldRenderer, warm_up
 from capture_service.sources.mock.worlds.table import BOX, CYLINDER, ROOM, ROW, SPHERE, WorldBuilder
 
 __all__ = [
     "BOX", "CYLINDER", "FAMILIES", "HELD_OUT_FAMILIES", "HELD_OUT_NOISE", "NOISE", "ROOM", "ROW",
     "SPHERE", "TEST_FAMILIES", "TRAIN_FAMILIES", "TRAIN_NOISE", "VALIDATION_FAMILIES",
+    "VALIDATION_NOISE",
     "CleanView", "Lighting", "WorldBuilder", "WorldFn", "WorldRenderer", "clutter_room",
     "corridor", "structures", "tabletop", "warm_up",
 ]  # fmt: skip

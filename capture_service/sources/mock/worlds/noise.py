@@ -1,5 +1,5 @@
 """Named noise settings: the D415 model's parameters and the light, drawn per sample; which
-settings train and which are held out."""
+settings train, which choose designs (validation) and which are held out for the test."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ __all__ = [
     "HELD_OUT_NOISE",
     "NOISE",
     "TRAIN_NOISE",
+    "VALIDATION_NOISE",
     "Lighting",
 ]
 
@@ -83,6 +84,32 @@ NOISE: dict[str, Callable[[np.random.Generator], tuple[Preset, Lighting]]] = {
         ),
         Lighting(0.2, 1.6),
     ),
+    # for choosing designs (with the validation family), never for training or the test:
+    # rough matching past the training ranges, where neighbours on one surface differ by
+    # more than 2 % of their depth at 3 m, and smooth matching with most edge pixels dropped
+    "validation_rough": _fixed(
+        Preset(
+            subpixel=0.2,
+            contrast_threshold=5.0,
+            edge_invalid=0.2,
+            confidence_noise=3.0,
+            correlated_share=0.4,
+            edge_fly=0.8,
+        ),
+        Lighting(0.22, 1.7),
+    ),
+    "validation_smooth": _fixed(
+        Preset(
+            subpixel=0.05,
+            contrast_threshold=9.0,
+            edge_invalid=0.8,
+            confidence_noise=2.0,
+            correlated_share=0.3,
+            edge_fly=0.3,
+        ),
+        Lighting(0.15, 2.0),
+    ),
 }
 TRAIN_NOISE = ("d415_random",)
+VALIDATION_NOISE = ("validation_rough", "validation_smooth")
 HELD_OUT_NOISE = ("d415_high_accuracy", "d415_rough", "wide_baseline_coarse")

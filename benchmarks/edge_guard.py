@@ -1,0 +1,116 @@
+"""The `guarded` form's edge rule on validation views, region by region: one model's weights
+in the `chain` form (no rule) and in the `guarded` form, beside raw depth, the smoother the
+forms start from and a masked 3x3 median. Validation family (`VALIDATION_FAMILIES`) under the
+training noise and `VALIDATION_NOISE`: what the rule's constants were chosen on; the test
+families and settings stay for `benchmarks/quality_regions.py`.
+
+    python benchmarks/edge_guard.py models/d415_guarded.onnx --out benchmarks/results/edge_guard
+
+writes `edge_guard.json` and `edge_guard.md`. About 3 minutes on 2 cores with the defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from capture_service.denoise.heldout_eval import TUNING_SEED_BASE, views
+from capture_service.denoise.regions import REGIONS, RegionScores, region_masks
+from capture_service.sources.mock.worlds import TRAIN_NOISE, VALIDATION_FAMILIES, VALIDATION_NOISE
+from capture_service.training.export import load_checkpoint
+from capture_service.training.network import DenoiserNet, classical_chain, masked_median3
+
+METHODS = ("raw", "median", "smoother", "chain form", "guarded form")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("model", type=Path, help="an exported chain or guarded model (.onnx + card)")
+    p.add_argument("--worlds", type=int, default=5, help="per setting")
+    p.add_argument("--cameras", type=int, default=2)
+    p.add_argument("--noise", nargs="*", default=[*TRAIN_NOISE, *VALIDATION_NOISE])
+    p.add_argument("--out", type=Path, help="write OUT.json and OUT.md")
+    args = p.parse_args()
+    torch.set_num_threads(2)
+    trained, _ = load_checkpoint(args.model)
+    forms = {}
+    for form in ("chain", "guarded"):
+        forms[form] = DenoiserNet(trained.net.ndf, form).eval()
+        forms[form].load_state_dict(trained.state_dict())
+    started = time.time()
+    results: dict[str, dict[str, Any]] = {}
+    for setting in args.noise:
+        scores = {m: RegionScores() for m in METHODS}
+        for v in views("tuning", args.worlds, args.cameras, (setting,), VALIDATION_FAMILIES, 1):
+            raw = v.frames[-1]
+            depth = torch.from_numpy(raw.astype(np.float32) / 1000)[None, None]
+            mask = (depth > 0).float()
+            with torch.no_grad():
+                outputs = {
+                    "raw": depth,
+                    "median": masked_median3(depth, mask),
+                    "smoother": classical_chain(depth, mask),
+                    "chain form": forms["chain"](depth, mask),
+                    "guarded form": forms["guarded"](depth, mask),
+                }
+            masks = region_masks(raw, v.truth)
+            for name, out in outputs.items():
+                mm = np.round(out[0, 0].numpy() * 1000).clip(0, 65535).astype(np.uint16)
+                scores[name].add(v.world, mm, v.truth, masks)
+        results[setting] = {m: s.summary(bootstrap=200) for m, s in scores.items()}
+        print(
+            setting, {m: round(r["edge_band"]["rmse_mm"], 2) for m, r in results[setting].items()}
+        )
+    meta = {
+        "model": str(args.model),
+        "families": list(VALIDATION_FAMILIES),
+        "views": f"{args.worlds} worlds x {args.cameras} cameras per setting, seeds from "
+        f"{TUNING_SEED_BASE}, one frame each",
+        "machine": f"{platform.machine()}, {platform.processor() or 'CPU'}",
+        "command": " ".join(["python", *sys.argv]),
+        "date": time.strftime("%Y-%m-%d"),
+        "seconds": round(time.time() - started, 1),
+    }
+    text = markdown(results, meta)
+    print(text)
+    if args.out:
+        args.out.with_suffix(".json").write_text(
+            json.dumps({"meta": meta, "results": results}, indent=1) + "\n"
+        )
+        args.out.with_suffix(".md").write_text(text)
+
+
+def markdown(results: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
+    lines = [
+        "# The edge rule on validation views",
+        "",
+        f"{meta['model']}; family {', '.join(meta['families'])}; {meta['views']}. RMSE in mm "
+        "by region (`denoise/regions.py`: flying pixels, raw over 100 mm off, scored apart), "
+        f"95 % bootstrap intervals over worlds. {meta['seconds']} s, {meta['date']}, "
+        f"`{meta['command']}`.",
+    ]
+    for setting, rows in results.items():
+        lines += ["", f"## {setting}", "", "| method | MAE | " + " | ".join(REGIONS) + " |"]
+        lines.append("|---" * (len(REGIONS) + 2) + "|")
+        for name, r in rows.items():
+            cells = [f"{r['all']['mae_mm']:.2f}"]
+            for region in REGIONS:
+                x = r[region]
+                lo, hi = x["rmse_ci"]
+                cells.append(f"{x['rmse_mm']:.2f} [{lo:.2f}, {hi:.2f}]")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
