@@ -274,10 +274,12 @@ def test_the_filtered_form_keeps_float32_precision_under_bf16_autocast():
 
 from capture_service.denoise.baselines import masked_median  # noqa: E402
 from capture_service.training.network import (  # noqa: E402
+    SORT9,
     classical_chain,
     disparity_smooth,
     erosions,
     masked_median3,
+    window3,
 )
 
 
@@ -321,6 +323,51 @@ def test_the_disparity_smoother_smooths_more_where_a_stereo_camera_is_noisier():
     gain_near = (disparity_smooth(near, mask, fb) - 1.0).std() / noise.std()
     gain_far = (disparity_smooth(far, mask, fb) - 4.0).std() / noise.std()
     assert gain_far < 0.5 < gain_near
+
+
+def test_the_sorting_network_sorts_any_nine_values():
+    """By the 0-1 principle a comparator network that sorts every 0/1 input sorts every
+    input: all 512 of them, and random floats with ties."""
+    for code in range(512):
+        v = [float((code >> i) & 1) for i in range(9)]
+        for i, j in SORT9:
+            v[i], v[j] = min(v[i], v[j]), max(v[i], v[j])
+        assert v == sorted(v), code
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        v = list(rng.integers(0, 5, 9).astype(float))
+        want = sorted(v)
+        for i, j in SORT9:
+            v[i], v[j] = min(v[i], v[j]), max(v[i], v[j])
+        assert v == want
+
+
+def test_window3_is_the_3x3_window_of_neighbours():
+    x = torch.rand((2, 1, 7, 9))
+    assert torch.equal(torch.cat(window3(x), 1), neighbours(x, 1))
+
+
+def test_the_disparity_smoother_is_the_weighted_mean_it_documents():
+    """Pixel by pixel: each pass replaces a valid pixel's disparity by the mean of its valid
+    3x3 neighbours (itself included) weighted exp(-((disp_j - disp_i) / sigma)^2)."""
+    rng = np.random.default_rng(7)
+    depth = (1.0 + rng.random((12, 14))).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.25] = 0
+    fb, sigma, passes = 20.0, 0.3, 3
+    valid = depth > 0
+    disp = np.where(valid, fb / np.maximum(depth, 0.05), 0.0)
+    for _ in range(passes):
+        new = np.zeros_like(disp)
+        for y, x in zip(*np.nonzero(valid), strict=True):
+            ys, xs = slice(max(y - 1, 0), y + 2), slice(max(x - 1, 0), x + 2)
+            d, m = disp[ys, xs], valid[ys, xs]
+            w = m * np.exp(-(((d - disp[y, x]) / sigma) ** 2))
+            new[y, x] = (w * d).sum() / w.sum()
+        disp = new
+    want = np.where(valid, fb / np.where(valid, disp, 1.0), 0.0)
+    t = torch.from_numpy(depth)[None, None]
+    got = disparity_smooth(t, (t > 0).float(), torch.tensor(fb), passes, sigma)[0, 0].numpy()
+    assert np.abs(got - want).max() < 1e-5
 
 
 def test_the_masked_median_matches_the_numpy_baseline_and_ignores_holes():

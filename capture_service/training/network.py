@@ -56,6 +56,7 @@ __all__ = [
     "GUARD_EDGE_SPAN",
     "MULTIPLE",
     "RESIDUAL_SCALE",
+    "SORT9",
     "DenoiserNet",
     "Fuse",
     "PartialBlock",
@@ -72,6 +73,7 @@ __all__ = [
     "masked_median3",
     "neighbours",
     "partial_conv2d",
+    "window3",
 ]
 
 MULTIPLE = 8  # three stride-2 stages
@@ -248,6 +250,39 @@ def neighbours(x: Tensor, radius: int = FILTER_RADIUS) -> Tensor:
     return F.conv2d(x, eye, padding=radius)
 
 
+def window3(x: Tensor) -> list[Tensor]:
+    """The 9 values of each pixel's 3x3 window as 9 tensors of `x`'s shape `(N, C, H, W)`,
+    zero beyond the border, row-major (the centre is item 4): `neighbours(x, 1)` as slices
+    of one padded copy, which the engines run several times faster than the one-hot
+    convolution and a sort over its channels."""
+    h, w = x.shape[-2], x.shape[-1]
+    padded = F.pad(x, (1, 1, 1, 1))
+    return [padded[..., dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)]
+
+
+def _sorting_network(n: int) -> list[tuple[int, int]]:
+    """Compare-exchange pairs that sort n values: Batcher's odd-even merge sort for the next
+    power of two, without the pairs past n (those would compare with +inf padding)."""
+    size = 1 << max(n - 1, 0).bit_length()
+    pairs, p = [], 1
+    while p < size:
+        k = p
+        while k >= 1:
+            for j in range(k % p, size - k, 2 * k):
+                for i in range(min(k, size - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return [(a, b) for a, b in pairs if b < n]
+
+
+SORT9 = _sorting_network(9)  # 28 pairs
+# half of a pixel's 8 neighbours (right, below-left, below, below-right); the others are
+# their opposites, and the smoother's weights are symmetric, so each pair is computed once
+_HALF_OFFSETS = ((0, 1), (1, -1), (1, 0), (1, 1))
+
+
 def edge_aware_mean(
     depth: Tensor,
     mask: Tensor,
@@ -271,13 +306,19 @@ def edge_aware_mean(
 def masked_median3(depth: Tensor, mask: Tensor) -> Tensor:
     """The median of each valid pixel's valid 3x3 neighbours (the mean of the middle two
     of an even count): `(N, 1, H, W)` -> `(N, 1, H, W)`, zero where `mask` is. A flying
-    pixel has its surfaces on either side and lands on one of them."""
-    d_n, m_n = neighbours(depth, 1), neighbours(mask, 1)  # (N, 9, H, W)
-    ordered, _ = torch.sort(torch.where(m_n > 0, d_n, torch.full_like(d_n, 1e4)), dim=1)
-    count = m_n.sum(1, keepdim=True)  # (N, 1, H, W), >= 1 at valid pixels
-    low = torch.div(count - 1, 2, rounding_mode="floor").clamp(min=0).long()
-    high = torch.div(count, 2, rounding_mode="floor").clamp(min=0, max=8).long()
-    middle = torch.gather(ordered, 1, low) + torch.gather(ordered, 1, high)
+    pixel has its surfaces on either side and lands on one of them. Sorted by a sorting
+    network (`SORT9`) of elementwise min and max, the invalid ones last."""
+    d_n, m_n = window3(depth), window3(mask)
+    invalid = torch.full_like(depth, 1e4)
+    v = [torch.where(m > 0, d, invalid) for d, m in zip(d_n, m_n, strict=True)]
+    for i, j in SORT9:
+        v[i], v[j] = torch.minimum(v[i], v[j]), torch.maximum(v[i], v[j])
+    count = torch.stack(m_n).sum(0)  # (N, 1, H, W), >= 1 at valid pixels
+    low = torch.div(count - 1, 2, rounding_mode="floor")
+    high = torch.div(count, 2, rounding_mode="floor")
+    middle = torch.zeros_like(depth)
+    for k, value in enumerate(v):
+        middle = middle + value * ((low == k).to(depth.dtype) + (high == k).to(depth.dtype))
     return 0.5 * middle * mask
 
 
@@ -301,13 +342,24 @@ def disparity_smooth(
     are averaged, so nothing crosses an invalid gap, however thin. `depth`, `mask`
     `(N, 1, H, W)` metres; `fb` `(N, 1, 1, 1)` or a scalar tensor, f (px) x baseline (m)."""
     disp = fb / depth.clamp(min=0.05) * mask  # (N, 1, H, W) pixels
-    m_n = neighbours(mask, 1)  # (N, 9, H, W)
+    h, w = depth.shape[-2], depth.shape[-1]
+
+    def at(padded: Tensor, dy: int, dx: int) -> Tensor:  # each pixel's neighbour (dy, dx)
+        return padded[..., 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+
+    mask_p = F.pad(mask, (1, 1, 1, 1))
+    both_valid = [mask * at(mask_p, dy, dx) for dy, dx in _HALF_OFFSETS]
     inv_sigma = 1.0 / sigma_px
     for _ in range(passes):
-        d_n = neighbours(disp, 1)
-        weight = m_n * torch.exp(-torch.square((d_n - disp) * inv_sigma))
-        total = weight.sum(1, keepdim=True)
-        disp = (weight * d_n).sum(1, keepdim=True) / total.clamp(min=1e-6) * mask
+        disp_p = F.pad(disp, (1, 1, 1, 1))
+        total, weighted = mask, disp  # the pixel itself, weight 1
+        for (dy, dx), valid in zip(_HALF_OFFSETS, both_valid, strict=True):
+            other = at(disp_p, dy, dx)
+            weight = valid * torch.exp(-torch.square((other - disp) * inv_sigma))
+            back = at(F.pad(weight, (1, 1, 1, 1)), -dy, -dx)  # the same pair seen from p - o
+            total = total + weight + back
+            weighted = weighted + weight * other + back * at(disp_p, -dy, -dx)
+        disp = weighted / total.clamp(min=1e-6) * mask
     return fb / disp.clamp(min=1e-6) * mask
 
 
@@ -328,11 +380,15 @@ def edge_guard(out: Tensor, base: Tensor, depth: Tensor, mask: Tensor) -> Tensor
     where the input's valid 3x3 range exceeds `GUARD_EDGE_SPAN` of the depth (an edge) and at
     least one valid neighbour lies within `GUARD_AGREE` of the pixel (a surface, not a
     flying pixel); `out` elsewhere. All `(N, 1, H, W)` metres, zero where `mask` is."""
-    d_n, m_n = neighbours(depth, 1), neighbours(mask, 1)  # (N, 9, H, W)
+    d_n, m_n = window3(depth), window3(mask)
     tol = GUARD_AGREE * depth
-    agree = (m_n * ((d_n - depth).abs() < tol).to(depth.dtype)).sum(1, keepdim=True) - mask
-    far = (d_n * m_n).amax(1, keepdim=True)
-    near = torch.where(m_n > 0, d_n, torch.full_like(d_n, 1e4)).amin(1, keepdim=True)
+    agree, far, near = torch.zeros_like(depth), depth * mask, torch.where(mask > 0, depth, 1e4)
+    for k, (d, m) in enumerate(zip(d_n, m_n, strict=True)):
+        if k == 4:
+            continue
+        agree = agree + m * ((d - depth).abs() < tol).to(depth.dtype)
+        far = torch.maximum(far, d * m)
+        near = torch.minimum(near, torch.where(m > 0, d, torch.full_like(d, 1e4)))
     held = (far - near > GUARD_EDGE_SPAN * depth) & (agree > 0.5) & (mask > 0)
     clamped = torch.minimum(torch.maximum(out, base - tol), base + tol)
     return torch.where(held, clamped, out) * mask
@@ -397,10 +453,10 @@ class DenoiserNet(nn.Module):
         out = self.net(x, mask)  # (N, 11, H, W): 8 gates, 2 blends, a residual
         with fp32:
             out = out.float()
-            b_n, m_n = neighbours(base, 1), neighbours(mask, 1)  # (N, 9, H, W)
-            diffs = (b_n - base) * m_n
-            diffs = torch.cat((diffs[:, :4], diffs[:, 5:]), 1)  # without the centre
-            moved = (out[:, :8] * diffs).sum(1, keepdim=True)
+            b_n, m_n = window3(base), window3(mask)
+            moved = torch.zeros_like(base)  # the gates, one per neighbour but the centre
+            for gate, k in enumerate((0, 1, 2, 3, 5, 6, 7, 8)):
+                moved = moved + out[:, gate : gate + 1] * (b_n[k] - base) * m_n[k]
             blends = out[:, 8:9] * (depth - base) + out[:, 9:10] * (median - base)
             residual = out[:, 10:11] * scale
             denoised = (base + moved + blends + residual) * mask
