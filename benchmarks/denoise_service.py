@@ -7,6 +7,9 @@ camera and set); "from capture" adds the time from the set's capture to the raw 
 Both are host wall-clock times of one machine.
 
     python benchmarks/denoise_service.py --seconds 20 --out benchmarks/results/denoise_service.json
+
+`--model` runs the network cases with another model (default `models/d415_filtered.onnx`,
+what the earlier results were measured with); `--cases` picks cases by name.
 """
 
 from __future__ import annotations
@@ -46,33 +49,39 @@ cameras:
 denoiser: {denoiser}
 """
 
-CASES = {
-    "bilateral (OpenCV), 1 worker": "{enabled: true, kind: bilateral}",
-    "librealsense spatial + temporal, 1 worker": "{enabled: true, kind: realsense}",
-    "network (onnxruntime CPU), 1 worker": (
-        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: onnxruntime}}"
-    ),
-    "network (onnxruntime CPU), 2 workers": (
-        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: onnxruntime, workers: 2}}"
-    ),
-    "network (OpenVINO fp32), 1 worker": (
-        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino}}"
-    ),
-    "network (OpenVINO fp32, 2 threads), 1 worker": (
-        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino, threads: 2}}"
-    ),
-    "network (OpenVINO bf16), 1 worker": (
-        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino, precision: bf16}}"
-    ),
-    "network (OpenVINO bf16), 2 workers": (
-        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino, precision: bf16,"
-        " workers: 2}"
-    ),
-    "network (OpenVINO bf16, 2 threads), 1 worker": (
-        f"{{enabled: true, kind: onnx, model: '{MODEL}', engine: openvino, precision: bf16,"
-        " threads: 2}"
-    ),
-}
+
+def cases(model: Path = MODEL) -> dict[str, str]:
+    """Every configuration benchmarked, the network ones with `model`."""
+    return {
+        "bilateral (OpenCV), 1 worker": "{enabled: true, kind: bilateral}",
+        "librealsense spatial + temporal, 1 worker": "{enabled: true, kind: realsense}",
+        "network (onnxruntime CPU), 1 worker": (
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: onnxruntime}}"
+        ),
+        "network (onnxruntime CPU), 2 workers": (
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: onnxruntime, workers: 2}}"
+        ),
+        "network (OpenVINO fp32), 1 worker": (
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino}}"
+        ),
+        "network (OpenVINO fp32, 2 threads), 1 worker": (
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, threads: 2}}"
+        ),
+        "network (OpenVINO bf16), 1 worker": (
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, precision: bf16}}"
+        ),
+        "network (OpenVINO bf16), 2 workers": (
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, precision: bf16,"
+            " workers: 2}"
+        ),
+        "network (OpenVINO bf16, 2 threads), 1 worker": (
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, precision: bf16,"
+            " threads: 2}"
+        ),
+    }
+
+
+CASES = cases()
 
 
 def pct(values: list[float], q: float) -> float | None:
@@ -159,9 +168,10 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--cases", help="only the cases whose names contain this text")
+    ap.add_argument("--model", type=Path, default=MODEL, help="the network cases' model")
     args = ap.parse_args()
     results = {}
-    for name, denoiser in CASES.items():
+    for name, denoiser in cases(args.model).items():
         if args.cases and args.cases not in name:
             continue
         print(f"{name} ...", file=sys.stderr, flush=True)
@@ -171,6 +181,7 @@ def main() -> None:
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
         "date": time.strftime("%Y-%m-%d"),
         "rig": "mock, 4 cameras, 640x360 @ 30 fps",
+        "model": str(args.model),
         "cases": results,
     }
     write_report(report, args.out)
