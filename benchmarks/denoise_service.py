@@ -81,9 +81,6 @@ def cases(model: Path = MODEL) -> dict[str, str]:
     }
 
 
-CASES = cases()
-
-
 def pct(values: list[float], q: float) -> float | None:
     return round(float(np.percentile(values, q)), 1) if values else None
 

@@ -105,33 +105,32 @@ def _sample() -> tuple[np.ndarray, np.ndarray]:
     return depth * mask, mask
 
 
-def _time_onnx(path: Path, threads: int, repeats: int) -> float:
-    import openvino as ov
-
-    depth, mask = _sample()
-    model = ov.Core().read_model(str(path))
-    model.reshape({i.get_any_name(): list(depth.shape) for i in model.inputs})
-    compiled = ov.Core().compile_model(model, "CPU", {"INFERENCE_NUM_THREADS": threads})
-    request = compiled.create_infer_request()
-    feed = dict(zip([i.get_any_name() for i in model.inputs], (depth, mask), strict=True))
-    request.infer(feed)
+def _median_ms(call: Callable[[], object], repeats: int) -> float:
+    """The median wall time of `call` in ms, after one warm-up call."""
+    call()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        request.infer(feed)
+        call()
         times.append(time.perf_counter() - t0)
     return 1000 * float(np.median(times))
 
 
+def _time_onnx(path: Path, threads: int, repeats: int) -> float:
+    import openvino as ov
+
+    depth, mask = _sample()
+    core = ov.Core()
+    model = core.read_model(str(path))
+    model.reshape({i.get_any_name(): list(depth.shape) for i in model.inputs})
+    request = core.compile_model(model, "CPU", {"INFERENCE_NUM_THREADS": threads}).create_infer_request()  # fmt: skip
+    feed = dict(zip([i.get_any_name() for i in model.inputs], (depth, mask), strict=True))
+    return _median_ms(lambda: request.infer(feed), repeats)
+
+
 def _time_model(path: Path, threads: int, repeats: int, frame: np.ndarray) -> tuple[float, np.ndarray]:  # fmt: skip
     den = Denoiser(path, threads=threads)
-    out = den.denoise(frame, 0.001)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = den.denoise(frame, 0.001)
-        times.append(time.perf_counter() - t0)
-    return 1000 * float(np.median(times)), out
+    return _median_ms(lambda: den.denoise(frame, 0.001), repeats), den.denoise(frame, 0.001)
 
 
 def main() -> None:

@@ -255,9 +255,14 @@ def window3(x: Tensor) -> list[Tensor]:
     zero beyond the border, row-major (the centre is item 4): `neighbours(x, 1)` as slices
     of one padded copy, which the engines run several times faster than the one-hot
     convolution and a sort over its channels."""
-    h, w = x.shape[-2], x.shape[-1]
     padded = F.pad(x, (1, 1, 1, 1))
-    return [padded[..., dy : dy + h, dx : dx + w] for dy in range(3) for dx in range(3)]
+    return [_shifted(padded, dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+
+
+def _shifted(padded: Tensor, dy: int, dx: int) -> Tensor:
+    """From a copy padded by one pixel on every side, each pixel's neighbour at (dy, dx)."""
+    h, w = padded.shape[-2] - 2, padded.shape[-1] - 2
+    return padded[..., 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
 
 
 def _sorting_network(n: int) -> list[tuple[int, int]]:
@@ -342,23 +347,18 @@ def disparity_smooth(
     are averaged, so nothing crosses an invalid gap, however thin. `depth`, `mask`
     `(N, 1, H, W)` metres; `fb` `(N, 1, 1, 1)` or a scalar tensor, f (px) x baseline (m)."""
     disp = fb / depth.clamp(min=0.05) * mask  # (N, 1, H, W) pixels
-    h, w = depth.shape[-2], depth.shape[-1]
-
-    def at(padded: Tensor, dy: int, dx: int) -> Tensor:  # each pixel's neighbour (dy, dx)
-        return padded[..., 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
-
     mask_p = F.pad(mask, (1, 1, 1, 1))
-    both_valid = [mask * at(mask_p, dy, dx) for dy, dx in _HALF_OFFSETS]
+    both_valid = [mask * _shifted(mask_p, dy, dx) for dy, dx in _HALF_OFFSETS]
     inv_sigma = 1.0 / sigma_px
     for _ in range(passes):
         disp_p = F.pad(disp, (1, 1, 1, 1))
         total, weighted = mask, disp  # the pixel itself, weight 1
         for (dy, dx), valid in zip(_HALF_OFFSETS, both_valid, strict=True):
-            other = at(disp_p, dy, dx)
+            other = _shifted(disp_p, dy, dx)
             weight = valid * torch.exp(-torch.square((other - disp) * inv_sigma))
-            back = at(F.pad(weight, (1, 1, 1, 1)), -dy, -dx)  # the same pair seen from p - o
+            back = _shifted(F.pad(weight, (1, 1, 1, 1)), -dy, -dx)  # the pair seen from p - o
             total = total + weight + back
-            weighted = weighted + weight * other + back * at(disp_p, -dy, -dx)
+            weighted = weighted + weight * other + back * _shifted(disp_p, -dy, -dx)
         disp = weighted / total.clamp(min=1e-6) * mask
     return fb / disp.clamp(min=1e-6) * mask
 
@@ -382,13 +382,14 @@ def edge_guard(out: Tensor, base: Tensor, depth: Tensor, mask: Tensor) -> Tensor
     flying pixel); `out` elsewhere. All `(N, 1, H, W)` metres, zero where `mask` is."""
     d_n, m_n = window3(depth), window3(mask)
     tol = GUARD_AGREE * depth
-    agree, far, near = torch.zeros_like(depth), depth * mask, torch.where(mask > 0, depth, 1e4)
+    invalid = torch.full_like(depth, 1e4)
+    agree, far, near = torch.zeros_like(depth), depth * mask, torch.where(mask > 0, depth, invalid)
     for k, (d, m) in enumerate(zip(d_n, m_n, strict=True)):
         if k == 4:
             continue
         agree = agree + m * ((d - depth).abs() < tol).to(depth.dtype)
         far = torch.maximum(far, d * m)
-        near = torch.minimum(near, torch.where(m > 0, d, torch.full_like(d, 1e4)))
+        near = torch.minimum(near, torch.where(m > 0, d, invalid))
     held = (far - near > GUARD_EDGE_SPAN * depth) & (agree > 0.5) & (mask > 0)
     clamped = torch.minimum(torch.maximum(out, base - tol), base + tol)
     return torch.where(held, clamped, out) * mask
