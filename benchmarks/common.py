@@ -1,4 +1,5 @@
-"""What the benchmark scripts share: loopback ports and writing their JSON report.
+"""What the benchmark scripts share: loopback ports, writing their JSON report, and the
+region tables of the validation benchmarks.
 
 The scripts run as `python benchmarks/NAME.py`, which puts this folder on the import path.
 """
@@ -29,3 +30,22 @@ def write_report(report: dict[str, Any], out: Path | None) -> None:
     print(text)
     if out:
         out.write_text(text + "\n")
+
+
+def region_tables(results: dict[str, dict[str, Any]]) -> list[str]:
+    """Markdown lines: per noise setting, a table of each method's MAE and RMSE by region with
+    its bootstrap interval (`RegionScores.summary` per method)."""
+    from capture_service.denoise.regions import REGIONS
+
+    lines: list[str] = []
+    for setting, rows in results.items():
+        lines += ["", f"## {setting}", "", "| method | MAE | " + " | ".join(REGIONS) + " |"]
+        lines.append("|---" * (len(REGIONS) + 2) + "|")
+        for name, r in rows.items():
+            cells = [f"{r['all']['mae_mm']:.2f}"]
+            for region in REGIONS:
+                x = r[region]
+                lo, hi = x["rmse_ci"]
+                cells.append(f"{x['rmse_mm']:.2f} [{lo:.2f}, {hi:.2f}]")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines

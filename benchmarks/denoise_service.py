@@ -9,7 +9,10 @@ Both are host wall-clock times of one machine.
     python benchmarks/denoise_service.py --seconds 20 --out benchmarks/results/denoise_service.json
 
 `--model` runs the network cases with another model (default `models/d415_filtered.onnx`,
-what the earlier results were measured with); `--cases` picks cases by name.
+what the earlier results were measured with); `--cases` picks cases by name (repeatable); `--record`
+records every set too (and reports what the recorder wrote and dropped). CPU is split by the
+service's threads' priority: the denoise workers and their engine's threads run niced
+(`WORKER_NICE`), everything else (capture, sets, publishing, recording) does not.
 """
 
 from __future__ import annotations
@@ -53,22 +56,26 @@ denoiser: {denoiser}
 def cases(model: Path = MODEL) -> dict[str, str]:
     """Every configuration benchmarked, the network ones with `model`."""
     return {
-        "bilateral (OpenCV), 1 worker": "{enabled: true, kind: bilateral}",
-        "librealsense spatial + temporal, 1 worker": "{enabled: true, kind: realsense}",
+        "defaults (no denoiser settings)": "{enabled: true}",
+        "bilateral (OpenCV), 1 worker": "{enabled: true, kind: bilateral, workers: 1}",
+        "librealsense spatial + temporal, 1 worker": "{enabled: true, kind: realsense, workers: 1}",
         "network (onnxruntime CPU), 1 worker": (
-            f"{{enabled: true, kind: onnx, model: '{model}', engine: onnxruntime}}"
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: onnxruntime, workers: 1}}"
         ),
         "network (onnxruntime CPU), 2 workers": (
             f"{{enabled: true, kind: onnx, model: '{model}', engine: onnxruntime, workers: 2}}"
         ),
         "network (OpenVINO fp32), 1 worker": (
-            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino}}"
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, workers: 1}}"
+        ),
+        "network (OpenVINO fp32), 2 workers": (
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, workers: 2}}"
         ),
         "network (OpenVINO fp32, 2 threads), 1 worker": (
-            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, threads: 2}}"
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, threads: 2, workers: 1}}"
         ),
         "network (OpenVINO bf16), 1 worker": (
-            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, precision: bf16}}"
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, precision: bf16, workers: 1}}"
         ),
         "network (OpenVINO bf16), 2 workers": (
             f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, precision: bf16,"
@@ -76,7 +83,7 @@ def cases(model: Path = MODEL) -> dict[str, str]:
         ),
         "network (OpenVINO bf16, 2 threads), 1 worker": (
             f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, precision: bf16,"
-            " threads: 2}"
+            " threads: 2, workers: 1}"
         ),
     }
 
@@ -85,7 +92,22 @@ def pct(values: list[float], q: float) -> float | None:
     return round(float(np.percentile(values, q)), 1) if values else None
 
 
-def run_case(denoiser: str, seconds: float) -> dict[str, object]:
+def cpu_seconds_by_nice(pid: int) -> dict[str, float]:
+    """CPU seconds so far of each thread of `pid`, summed by whether the thread runs niced."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {"niced": 0.0, "not_niced": 0.0}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the thread ended
+            continue
+        # after the name: state is field 3, utime 14, stime 15, nice 19 (1-based)
+        cpu = (int(fields[11]) + int(fields[12])) / tick
+        out["niced" if int(fields[16]) > 0 else "not_niced"] += cpu
+    return out
+
+
+def run_case(denoiser: str, seconds: float, record: bool = False) -> dict[str, object]:
     client_port, service_port = free_port(), free_port()
     ep = lambda p: f"tcp/127.0.0.1:{p}"  # noqa: E731
     raw_pub: dict[tuple[str, int], tuple[int, int]] = {}  # (camera, set) -> (t_pub, t_sync)
@@ -117,8 +139,11 @@ def run_case(denoiser: str, seconds: float) -> dict[str, object]:
         thread = threading.Thread(target=drain, daemon=True)
         thread.start()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        argv = [sys.executable, "-m", "capture_service", "run", "--config", str(cfg)]
+        if record:
+            argv += ["--record", str(Path(tmp) / "recording")]
         proc = subprocess.Popen(
-            [sys.executable, "-m", "capture_service", "run", "--config", str(cfg)],
+            argv,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
@@ -128,9 +153,13 @@ def run_case(denoiser: str, seconds: float) -> dict[str, object]:
         deadline = time.monotonic() + 60
         while not denoised and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.1)
+        if proc.poll() is not None:
+            raise RuntimeError(f"service stopped at start: {proc.communicate()[1][-2000:]}")
         start_raw, start_den, t0 = counts["raw"], len(denoised), time.monotonic()
+        cpu0 = cpu_seconds_by_nice(proc.pid)
         time.sleep(seconds)
         window = time.monotonic() - t0
+        cpu1 = cpu_seconds_by_nice(proc.pid)
         end_raw, end_den = counts["raw"], len(denoised)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=30)
@@ -149,14 +178,24 @@ def run_case(denoiser: str, seconds: float) -> dict[str, object]:
         after_capture.append((m["t_pub_ns"] - raw[1]) / 1e6)
         inference.append(float(m["t_denoise_ms"]))
     per_camera = len(steady) / window / 4
+    by_camera: dict[str, int] = defaultdict(int)
+    for m in steady:
+        by_camera[m["camera"]] += 1
+    recorded = [line for line in err.splitlines() if "| recorded " in line]
     return {
         "seconds": round(window, 1),
         "raw_fps_per_camera": round((end_raw - start_raw) / window / 4, 1),
         "denoised_fps_per_camera": round(per_camera, 2),
+        "denoised_fps_slowest_camera": round(min(by_camera.values(), default=0) / window, 2),
         "denoised_frames": len(steady),
-        "raw_to_denoised_ms": {"p50": pct(after_raw, 50), "p90": pct(after_raw, 90)},
+        "raw_to_denoised_ms": {
+            q: pct(after_raw, v) for q, v in (("p50", 50), ("p90", 90), ("p99", 99))
+        },
         "capture_to_denoised_ms": {"p50": pct(after_capture, 50), "p90": pct(after_capture, 90)},
         "denoise_call_ms": {"p50": pct(inference, 50), "p90": pct(inference, 90)},
+        "cores": {k: round((cpu1[k] - cpu0[k]) / window, 2) for k in cpu0},
+        # the service's last stats line names what the recorder wrote and dropped
+        "recorder": recorded[-1].split("| recorded ", 1)[1].split(" |")[0] if recorded else None,
     }
 
 
@@ -164,21 +203,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--out", type=Path)
-    ap.add_argument("--cases", help="only the cases whose names contain this text")
+    ap.add_argument(
+        "--cases", action="append", help="only the cases whose names contain this text (repeatable)"
+    )
     ap.add_argument("--model", type=Path, default=MODEL, help="the network cases' model")
+    ap.add_argument("--record", action="store_true", help="record every set as well")
     args = ap.parse_args()
     results = {}
-    for name, denoiser in cases(args.model).items():
-        if args.cases and args.cases not in name:
+    # the config is written to a temporary folder: a relative path would resolve there
+    for name, denoiser in cases(args.model.resolve()).items():
+        if args.cases and not any(text in name for text in args.cases):
             continue
         print(f"{name} ...", file=sys.stderr, flush=True)
-        results[name] = run_case(denoiser, args.seconds)
+        results[name] = run_case(denoiser, args.seconds, args.record)
         print(json.dumps(results[name]), file=sys.stderr, flush=True)
     report = {
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
         "date": time.strftime("%Y-%m-%d"),
         "rig": "mock, 4 cameras, 640x360 @ 30 fps",
         "model": str(args.model),
+        "recording": args.record,
         "cases": results,
     }
     write_report(report, args.out)

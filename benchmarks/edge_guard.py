@@ -24,8 +24,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import region_tables
+
 from capture_service.denoise.heldout_eval import TUNING_SEED_BASE, views
-from capture_service.denoise.regions import REGIONS, RegionScores, region_masks
+from capture_service.denoise.regions import RegionScores, region_masks
 from capture_service.sources.mock.worlds import TRAIN_NOISE, VALIDATION_FAMILIES, VALIDATION_NOISE
 from capture_service.training.export import load_checkpoint
 from capture_service.training.network import DenoiserNet, classical_chain, masked_median3
@@ -99,16 +101,7 @@ def markdown(results: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
         f"95 % bootstrap intervals over worlds. {meta['seconds']} s, {meta['date']}, "
         f"`{meta['command']}`.",
     ]
-    for setting, rows in results.items():
-        lines += ["", f"## {setting}", "", "| method | MAE | " + " | ".join(REGIONS) + " |"]
-        lines.append("|---" * (len(REGIONS) + 2) + "|")
-        for name, r in rows.items():
-            cells = [f"{r['all']['mae_mm']:.2f}"]
-            for region in REGIONS:
-                x = r[region]
-                lo, hi = x["rmse_ci"]
-                cells.append(f"{x['rmse_mm']:.2f} [{lo:.2f}, {hi:.2f}]")
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += region_tables(results)
     return "\n".join(lines) + "\n"
 
 

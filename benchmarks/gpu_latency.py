@@ -9,7 +9,7 @@ copy the result back, synchronise; medians and 99th percentiles over `--repeats`
 warm-up. fp16 and bf16 run under autocast (the chain and filtered forms keep their filters in
 float32).
 
-    python benchmarks/gpu_latency.py models/d415_guarded.onnx models/d415_filtered.onnx \
+    python benchmarks/gpu_latency.py models/d415_guarded.onnx models/d415_fast.onnx \
         --out benchmarks/results/gpu_latency
 
 Runs on a CPU too (`--device cpu`), which is how the tests keep it working.

@@ -372,8 +372,11 @@ class DenoiserConfig(_Model):
     model: Path | None = Field(
         None,
         description="The .onnx model (its .json model card beside it); none: the shipped "
-        "d415_guarded.onnx (models/ of the source tree, carried in the wheel); d415_chain.onnx "
-        "and d415_filtered.onnx are the earlier models, still there to name.",
+        "d415_fast.onnx (models/ of the source tree, carried in the wheel), fast enough for "
+        "every frame of a rig on a few CPU cores, or d415_guarded.onnx, the full model, where "
+        "onnxruntime has a GPU provider the config asks for; name d415_guarded.onnx to run the "
+        "full model on a CPU (better on flying pixels, about 30 times slower); d415_chain.onnx "
+        "and d415_filtered.onnx are earlier models, still there to name.",
     )
     engine: Literal["openvino", "onnxruntime", "auto"] = Field(
         DEFAULT_ENGINE,
@@ -397,7 +400,14 @@ class DenoiserConfig(_Model):
     threads: int | None = Field(
         None, ge=1, description="Inference threads per worker (1 when not given)."
     )
-    workers: int = Field(1, ge=1, le=16, description="Parallel denoise workers.")
+    workers: int = Field(
+        2,
+        ge=1,
+        le=16,
+        description="Parallel denoise workers, each on its own set (two by default: with the "
+        "fast model on 2 cores, 15.5-17.8 denoised fps per camera against 8-11 with one; they run "
+        "niced, so capture keeps its rate).",
+    )
     isolation: Literal["thread", "process"] = Field(
         "thread",
         description="process: the network runs in a stand-alone worker the service starts and "

@@ -7,9 +7,9 @@ mock:
 denoiser:
   enabled: true
   kind: onnx              # or bilateral, or realsense (librealsense's filters; no model)
-  model: null             # the shipped d415_guarded.onnx; or a path (relative to this file)
+  model: null             # the shipped d415_fast.onnx (d415_guarded.onnx on a GPU host); or a path (relative to this file)
   engine: openvino        # or onnxruntime: the reference, and GPU providers; or auto
   precision: fp32         # bf16: no faster for this model, and less accurate
   providers: [cpu]        # onnxruntime's: e.g. [tensorrt, cuda, cpu] on a GPU host
   threads: 1
-  workers: 1
+  workers: 2              # each on its own set; niced, so capture keeps its rate

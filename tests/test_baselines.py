@@ -94,3 +94,24 @@ def test_a_missing_shipped_model_means_no_denoising_not_a_crash(monkeypatch, tmp
         factory.build_denoiser(config, (360, 640))
     config.enabled = False
     assert factory.build_denoiser(config, (360, 640)) is None
+
+
+def test_a_config_that_names_no_model_gets_the_fast_one_unless_a_gpu_provider_runs():
+    """On a CPU the default is the fast model, also when the config asks for GPU providers
+    this onnxruntime does not have (they fall back to the CPU); the full model is the
+    default only where one of them is there."""
+    import onnxruntime as ort
+
+    from capture_service.denoise import FULL_MODEL, SHIPPED_MODEL
+    from capture_service.denoise.factory import build_denoiser, default_model
+
+    cpu = parse_config("cameras: [{name: a, serial: '1'}]\n").denoiser
+    assert default_model(cpu) == SHIPPED_MODEL and SHIPPED_MODEL.stem == "d415_fast"
+    gpu = parse_config(
+        "cameras: [{name: a, serial: '1'}]\n"
+        "denoiser: {engine: onnxruntime, providers: [cuda, cpu]}\n"
+    ).denoiser
+    has_cuda = "CUDAExecutionProvider" in ort.get_available_providers()
+    assert default_model(gpu) == (FULL_MODEL if has_cuda else SHIPPED_MODEL)
+    denoiser = build_denoiser(cpu, (96, 128))
+    assert denoiser is not None and denoiser.model_id.startswith("d415_fast@")

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from capture_service.denoise import SHIPPED_MODEL
+from capture_service.denoise import FULL_MODEL, SHIPPED_MODEL
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_latency.py"
 
@@ -26,19 +26,20 @@ def load_script():
     return module
 
 
-def test_the_gpu_script_times_the_shipped_model_on_a_cpu(tmp_path):
+def test_the_gpu_script_times_the_fast_and_the_full_model_on_a_cpu(tmp_path):
     script = load_script()
     out = tmp_path / "gpu"
     report = script.main([
-        str(SHIPPED_MODEL), "--device", "cpu", "--size", "96x64", "--batches", "1,4",
-        "--precisions", "fp32,bf16", "--repeats", "3", "--out", str(out),
+        str(SHIPPED_MODEL), str(FULL_MODEL), "--device", "cpu", "--size", "96x64",
+        "--batches", "1,4", "--precisions", "fp32,bf16", "--repeats", "3", "--out", str(out),
     ])  # fmt: skip
-    entry = report["models"][SHIPPED_MODEL.stem]
-    assert entry["parity_max_abs_m"] < 1e-4
-    runs = {(r["batch"], r["precision"]) for r in entry["runs"]}
-    assert runs == {(1, "fp32"), (1, "bf16"), (4, "fp32"), (4, "bf16")}
-    for r in entry["runs"]:
-        assert 0 < r["ms_per_call_p50"] <= r["ms_per_call_p99"]
-        assert r["ms_per_frame_p50"] == pytest.approx(r["ms_per_call_p50"] / r["batch"], abs=1e-3)
+    for model in (SHIPPED_MODEL, FULL_MODEL):
+        entry = report["models"][model.stem]
+        assert entry["parity_max_abs_m"] < 1e-4
+        runs = {(r["batch"], r["precision"]) for r in entry["runs"]}
+        assert runs == {(1, "fp32"), (1, "bf16"), (4, "fp32"), (4, "bf16")}
+        for r in entry["runs"]:
+            assert 0 < r["ms_per_call_p50"] <= r["ms_per_call_p99"]
+            assert r["ms_per_frame_p50"] == pytest.approx(r["ms_per_call_p50"] / r["batch"], abs=1e-3)  # fmt: skip
+        assert model.stem in out.with_suffix(".md").read_text()
     assert json.loads(out.with_suffix(".json").read_text()) == report
-    assert SHIPPED_MODEL.stem in out.with_suffix(".md").read_text()

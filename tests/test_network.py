@@ -244,12 +244,16 @@ def test_every_form_trains_and_keeps_holes_out(form):
         assert torch.allclose(net(noisy, mask) * mask, net(garbage, mask) * mask, atol=1e-5)
 
 
-@pytest.mark.parametrize("form", ["residual", "filtered", "chain", "guarded"])
+def _output_weight(net):
+    return net.net.out.weight if net.form == "fast" else net.net.dec1_1.conv.weight
+
+
+@pytest.mark.parametrize("form", ["residual", "filtered", "chain", "guarded", "fast"])
 def test_the_new_forms_export_and_match_onnxruntime(tmp_path, form):
     torch.manual_seed(1)
     net = DenoiserNet(ndf=4, form=form).eval()
     with torch.no_grad():  # a non-zero output layer, as after training
-        net.net.dec1_1.conv.weight.normal_(0, 0.05)
+        _output_weight(net).normal_(0, 0.05)
     path = tmp_path / f"{form}.onnx"
     export(net, path)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -393,17 +397,18 @@ def test_erosions_code_the_distance_to_the_nearest_invalid_pixel():
     assert e[0, :, 0, 0].tolist() == [1.0, 1.0, 1.0]  # the border is not a hole
 
 
-def test_the_chain_form_keeps_its_graph_width_dynamic(tmp_path):
+@pytest.mark.parametrize("form", ["chain", "fast"])
+def test_the_chain_forms_keep_their_graph_width_dynamic(tmp_path, form):
     """f · baseline comes from the input's width inside the graph: an export traced at one
     size matches torch at others."""
     torch.manual_seed(2)
-    net = DenoiserNet(ndf=4, form="chain").eval()
+    net = DenoiserNet(ndf=4, form=form).eval()
     with torch.no_grad():
-        net.net.dec1_1.conv.weight.normal_(0, 0.05)
-    path = tmp_path / "chain.onnx"
+        _output_weight(net).normal_(0, 0.05)
+    path = tmp_path / f"{form}.onnx"
     export(net, path)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    for shape in ((1, 1, 40, 64), (2, 1, 72, 128)):
+    for shape in ((1, 1, 40, 64), (2, 1, 72, 128), (1, 1, 37, 51)):
         _, noisy, mask = sparse_scene(shape)
         (out,) = session.run(None, {"depth": noisy.numpy(), "mask": mask.numpy()})
         with torch.no_grad():
@@ -448,3 +453,56 @@ def test_the_guarded_form_keeps_edge_pixels_that_agree_with_a_neighbour_on_their
     assert not agrees[fly] and at_edge[fly]
     assert held[fly] == free[fly] and abs(float(held[fly] - depth[fly])) > 0.05
     assert torch.equal(held[~at_edge], free[~at_edge])  # off edges the forms are the same
+
+
+def test_a_training_crop_sees_the_smoother_of_its_whole_frame():
+    """The smoother works in disparity pixels, which scale with the frame's width: a crop
+    given its frame's width gets the whole frame's smoothing (away from the crop's border,
+    beyond the smoother's reach); taken for a frame of its own it would be smoothed less."""
+    g = torch.Generator().manual_seed(6)
+    mask = (torch.rand(1, 1, 48, 640, generator=g) > 0.2).float()
+    noisy = (2.0 + 0.04 * torch.randn(mask.shape, generator=g)) * mask  # a wall at 2 m
+    net = DenoiserNet(ndf=4, form="chain").eval()  # untrained: the smoother itself
+    with torch.no_grad():
+        whole = net(noisy, mask)[..., 12:36, 212:268]
+        crop = noisy[..., :, 200:280], mask[..., :, 200:280]
+        told = net(*crop, full_width=640)[..., 12:36, 12:68]
+        alone = net(*crop)[..., 12:36, 12:68]
+    assert torch.allclose(told, whole, atol=1e-6)
+    assert float((alone - whole).abs().max()) > 0.005
+
+
+def _box_scene(shape=(1, 1, 64, 96), seed=4):
+    """A box at 1.2 m in front of a wall at 2.4 m, 2 mm noise, 10 % invalid: clean, noisy,
+    mask."""
+    g = torch.Generator().manual_seed(seed)
+    clean = torch.full(shape, 2.4)
+    clean[..., 16:48, 24:72] = 1.2
+    mask = (torch.rand(shape, generator=g) > 0.1).float()
+    noisy = clean * (1 + 0.002 * torch.randn(shape, generator=g))
+    return clean * mask, noisy * mask, mask
+
+
+def test_the_fast_form_smooths_surfaces_and_keeps_edges_where_the_input_puts_them():
+    """Untrained (its correction starts at zero), the fast form is the half-resolution
+    smoother brought back to full resolution by the edge-aware upsampling: noise on the
+    surfaces drops, no pixel beside the box's edge is moved towards the other surface, and
+    invalid pixels stay invalid."""
+    clean, noisy, mask = _box_scene()
+    net = DenoiserNet(ndf=4, form="fast").eval()
+    with torch.no_grad():
+        out = net(noisy, mask)
+    valid = mask > 0
+    err_in, err_out = (noisy - clean)[valid], (out - clean)[valid]
+    assert float(err_out.square().mean().sqrt()) < 0.6 * float(err_in.square().mean().sqrt())
+    # no pixel mixes the two surfaces: each stays within 1 % of its own
+    assert ((out - clean).abs()[valid] < 0.01 * clean[valid]).all()
+    assert torch.equal(out == 0, mask == 0)
+
+
+def test_the_fast_form_is_a_twentieth_of_the_full_model_or_less():
+    """At most 0.5 GMAC per 640x360 frame, against the full model's 10."""
+    fast, full = DenoiserNet(ndf=8, form="fast"), DenoiserNet(ndf=8, form="guarded")
+    assert count_macs(fast, 360, 640) <= 0.5e9
+    assert count_macs(full, 360, 640) == pytest.approx(10.18e9, rel=0.01)
+    assert count_macs(fast, 360, 640) == pytest.approx(0.082e9, rel=0.02)

@@ -1,6 +1,8 @@
-"""The shipped model on held-out views, region by region: beside holes and inside surfaces
+"""The shipped models on held-out views, region by region: beside holes and inside surfaces
 they must leave the depth closer to the truth than raw, under the mock D415's held-out
-settings and under the simulator written apart from it; and holes stay holes.
+settings and under the simulator written apart from it; and holes stay holes. The fast model
+(the default on a CPU) must also keep the edge band no worse than raw; the full model must
+put flying pixels back (the fast one only must not make them worse).
 
 The edge band is not asserted: there the model is still worse than raw under rough noise
 and on the second simulator (benchmarks/results/quality_regions.md), the open part of the
@@ -13,14 +15,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture_service.denoise import SHIPPED_MODEL
+from capture_service.denoise import FULL_MODEL, SHIPPED_MODEL
 from capture_service.denoise.heldout_eval import score, views
 from capture_service.denoise.runtime import Denoiser
 
 
-@pytest.fixture(scope="module")
-def shipped():
-    return Denoiser(SHIPPED_MODEL, threads=2)
+@pytest.fixture(scope="module", params=[SHIPPED_MODEL, FULL_MODEL], ids=lambda p: p.stem)
+def shipped(request):
+    return Denoiser(request.param, threads=2)
 
 
 @pytest.mark.parametrize("setting", ["d415_high_accuracy", "d415_rough", "stereo_plain"])
@@ -28,9 +30,11 @@ def test_beside_holes_and_inside_surfaces_the_shipped_model_is_no_worse_than_raw
     test = views("test", worlds=1, cameras=1, noise=(setting,), frames=1)
     mine = score(shipped, test).regions.summary(bootstrap=1)
     raw = score(_Raw(), test).regions.summary(bootstrap=1)
-    for region in ("hole_rim", "interior"):
+    fast = shipped.card.raw.get("form") == "fast"
+    for region in ("hole_rim", "interior", *(("edge_band",) if fast else ())):
         assert mine[region]["rmse_mm"] < raw[region]["rmse_mm"], (region, mine, raw)
-    assert mine["flying"]["rmse_mm"] < 0.6 * raw["flying"]["rmse_mm"]
+    flying_bound = 1.0 if fast else 0.6
+    assert mine["flying"]["rmse_mm"] < flying_bound * raw["flying"]["rmse_mm"]
     assert mine["all"]["mae_mm"] < 0.8 * raw["all"]["mae_mm"]
 
 

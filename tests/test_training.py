@@ -117,7 +117,7 @@ class _Returns(torch.nn.Module):
         super().__init__()
         self.out = out
 
-    def forward(self, depth, mask):
+    def forward(self, depth, mask, full_width=None):
         return self.out
 
 

@@ -31,7 +31,8 @@ def add_parser(sub: SubParsers) -> None:
         "self-supervision (truth only for the validation curve)",
     )  # fmt: skip
     train.add_argument(
-        "--form", choices=["direct", "residual", "filtered", "chain", "guarded"], default="guarded",
+        "--form", choices=["direct", "residual", "filtered", "chain", "guarded", "fast"],
+        default="guarded",
         help="the network's output form (see docs/model-format.md)",
     )  # fmt: skip
     train.add_argument("--steps", type=int, default=20000, help="the run's total steps")

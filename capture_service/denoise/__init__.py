@@ -6,6 +6,7 @@ from typing import Final
 
 __all__ = [
     "DEFAULT_ENGINE",
+    "FULL_MODEL",
     "GPU_PROVIDERS",
     "MODELS_DIR",
     "SHIPPED_MODEL",
@@ -22,8 +23,11 @@ def _models_dir() -> Path:
 
 MODELS_DIR = _models_dir()
 # the model that ships with the project: what the service denoises with when a config names
-# none (see its model card beside it)
-SHIPPED_MODEL = MODELS_DIR / "d415_guarded.onnx"
+# none, on a CPU: fast enough for every frame of a rig (see its model card beside it)
+SHIPPED_MODEL = MODELS_DIR / "d415_fast.onnx"
+# the full model, its teacher: the default where a GPU provider runs the network, and the
+# one to name in denoiser.model where quality matters more than every frame
+FULL_MODEL = MODELS_DIR / "d415_guarded.onnx"
 # what runs the network where neither the config nor the command line says: the same output as
 # onnxruntime, faster on CPUs for the shipped models
 DEFAULT_ENGINE: Final = "openvino"

@@ -36,6 +36,7 @@ __all__ = [
     "ModelCard",
     "choose_providers",
     "file_sha256",
+    "gpu_available",
 ]
 
 if TYPE_CHECKING:
@@ -97,6 +98,13 @@ def file_sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def gpu_available(wanted: list[str]) -> bool:
+    """Whether this onnxruntime build has any of the `wanted` providers (names of
+    `PROVIDERS`)."""
+    available = set(ort.get_available_providers())
+    return any(PROVIDERS.get(w) in available for w in wanted)
 
 
 def choose_providers(wanted: list[str]) -> list[str]:

@@ -43,6 +43,9 @@ class Batch:
     images: torch.Tensor
     K: torch.Tensor  # (B, 3, 3)
     T_rig_camera: torch.Tensor  # (B, 4, 4)
+    # the width of the frames these were cropped from: the chain forms' smoother works in
+    # disparity pixels, which scale with it (`DenoiserNet.forward`)
+    full_width: int | None = None
 
 
 class WorldPool:
@@ -123,7 +126,7 @@ class WorldPool:
             k[1, 2] -= y
             K.append(k)
             T.append(view.T_rig_camera)
-        return _batch(depth, truth, ir, K, T)
+        return _batch(depth, truth, ir, K, T, full_width=w)
 
 
 def world_batch(
@@ -146,6 +149,7 @@ def world_batch(
     ):
         raise ValueError("one photometric image per view, of its depth's size")
     K = [x.intrinsics.matrix() for x in v]
+    full_width = depth[0].shape[1]
     if crop is not None:
         h, w = depth[0].shape
         ch, cw = min(crop[0], h), min(crop[1], w)
@@ -157,7 +161,7 @@ def world_batch(
         for k in K:
             k[0, 2] -= x
             k[1, 2] -= y
-    return _batch(depth, truth, images, K, [x.T_rig_camera for x in v])
+    return _batch(depth, truth, images, K, [x.T_rig_camera for x in v], full_width)
 
 
 def _batch(
@@ -166,6 +170,7 @@ def _batch(
     images: list[npt.NDArray[np.uint8]],
     K: list[npt.NDArray[np.float64]],
     T: list[npt.NDArray[np.float64]],
+    full_width: int | None = None,
 ) -> Batch:
     d = torch.from_numpy(np.stack(depth)[:, None].astype(np.float32) * np.float32(0.001))
     stacked = np.stack(images)  # (B, H, W) IR or (B, H, W, 3) colour
@@ -177,4 +182,5 @@ def _batch(
         images=torch.from_numpy(np.ascontiguousarray(chw).astype(np.float32) / np.float32(255.0)),
         K=torch.from_numpy(np.stack(K).astype(np.float32)),
         T_rig_camera=torch.from_numpy(np.stack(T).astype(np.float32)),
+        full_width=full_width,
     )

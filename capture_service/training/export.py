@@ -48,6 +48,20 @@ FORM_DESCRIPTIONS["guarded"] = FORM_DESCRIPTIONS["chain"] + (
     "; then a fixed rule: at a depth edge (valid 3x3 range over 4 % of the depth), a pixel "
     "with a valid neighbour within 2 % of its depth stays within 2 % of the smoothed depth"
 )
+FORM_DESCRIPTIONS["fast"] = (
+    "each 2x2 block's valid pixels averaged in the disparity domain and smoothed there "
+    "(2 passes of the chain's smoother, at half resolution); a small network of plain "
+    "convolutions at 1/4, 1/8 and 1/16 of the resolution corrects that estimate; an "
+    "edge-aware upsampling brings back full resolution: each pixel takes a softmax-weighted "
+    "mean of the 4 half-resolution estimates around it, weighted by closeness to its own "
+    "disparity and by the network's logits, and keeps a learned share of its own "
+    "measurement; the correction starts at zero"
+)
+ARCHITECTURES = {form: ARCHITECTURE for form in FORM_DESCRIPTIONS}
+ARCHITECTURES["fast"] = (
+    "U-Net of plain convolutions at a quarter of the resolution, inside a half-resolution "
+    "disparity smoother and an edge-aware upsampling"
+)
 
 
 def save_checkpoint(model: DenoiserNet, path: Path, training: dict[str, Any] | None = None,
@@ -104,12 +118,12 @@ def export_onnx(
     card = {
         "format": "capture-service/model-card/1",
         "name": out.stem,
-        "architecture": ARCHITECTURE,
+        "architecture": ARCHITECTURES[model.form],
         "ndf": model.net.ndf,
         "form": model.form,
         "form_description": FORM_DESCRIPTIONS[model.form],
         "parameters": count_parameters(model),
-        "gmac_640x360": round(count_macs(model.net, 360, 640) / 1e9, 3),
+        "gmac_640x360": round(count_macs(model, 360, 640) / 1e9, 3),
         "inputs": {
             "depth": "float32 (N, 1, H, W), metres, 0 = invalid",
             "mask": "float32 (N, 1, H, W), 1 where depth > 0",

@@ -35,6 +35,21 @@ crops other sizes).
   Snapping such a pixel to the other side costs the whole depth jump; without the rule the
   network learned to move every edge pixel. Unsupported edge pixels (flying ones) and
   everything off edges get the network's correction as in `chain`. Same weights as `chain`.
+- `fast`: the same idea at a fraction of the cost, for every frame of a rig on a few CPU
+  cores. Each 2x2 block's valid pixels are averaged in the disparity domain and smoothed
+  there (`FAST_PASSES` passes of the chain's smoother); a small network of plain
+  convolutions (`QuarterUNet`) at a quarter of the resolution and below corrects that
+  half-resolution estimate. Full resolution comes back by an edge-aware upsampling: each
+  pixel takes a softmax-weighted mean of the four half-resolution estimates around it
+  (its own block and the three towards its corner), weighted by how close each is to the
+  pixel's own disparity and by the network's logits, then keeps a learned share of its
+  own measurement. So an edge stays where the input puts it, and an invalid pixel stays
+  invalid. The network's output layer starts at zero: untrained, the form is the
+  half-resolution smoother upsampled that way.
+
+`DenoiserNet.forward` takes the width of the frame a training crop was cut from: the chain
+forms' smoother works in disparity pixels, which scale with the frame's width, and a crop
+must see the smoother the whole frame gets.
 """
 
 from __future__ import annotations
@@ -48,6 +63,7 @@ __all__ = [
     "CHAIN_RIM_LEVELS",
     "CHAIN_SIGMA_PX",
     "D415_FB_PER_WIDTH",
+    "FAST_PASSES",
     "FILTER_PASSES",
     "FILTER_RADIUS",
     "FILTER_RANGE",
@@ -63,6 +79,7 @@ __all__ = [
     "PartialConv2d",
     "PartialResidual",
     "PartialUNet",
+    "QuarterUNet",
     "classical_chain",
     "count_macs",
     "count_parameters",
@@ -73,11 +90,12 @@ __all__ = [
     "masked_median3",
     "neighbours",
     "partial_conv2d",
+    "smooth_disparity",
     "window3",
 ]
 
 MULTIPLE = 8  # three stride-2 stages
-FORMS = ("direct", "residual", "filtered", "chain", "guarded")
+FORMS = ("direct", "residual", "filtered", "chain", "guarded", "fast")
 RESIDUAL_SCALE = 0.02  # a correction output of 1 moves the depth by 2 % of the mean depth
 FILTER_RADIUS = 2  # the filter's and the gates' 5x5 window
 FILTER_RANGE = 0.02  # the filter's range weight: depth differences relative to the depth
@@ -89,6 +107,11 @@ CHAIN_RIM_LEVELS = 3  # distance-to-invalid channels: valid after 1, 2, 3 erosio
 # the guarded form's rule (see `edge_guard`)
 GUARD_AGREE = 0.02  # a neighbour within this share of the depth agrees with the pixel
 GUARD_EDGE_SPAN = 0.04  # a valid 3x3 depth range above this share of the depth is an edge
+FAST_MULTIPLE = 16  # 2x2 blocks, then the network's quarter resolution and two stride-2 stages
+FAST_PASSES = 2  # the fast form's smoother passes, at half resolution
+FAST_FEATURES = 13  # the network's input channels (`_quarter_features`)
+FAST_OUTPUTS = 7  # a disparity residual, 4 candidate logits, a log range scale, a keep logit
+FAST_KEEP_BIAS = -2.0  # the untrained form keeps sigmoid(-2) = 12 % of each measurement
 # f · baseline of a D415 at width W: f = W / (2 tan(HFOV / 2)), HFOV 65 deg, baseline 55 mm
 D415_FB_PER_WIDTH = 0.055 / (2 * 0.6371)
 
@@ -241,6 +264,39 @@ class PartialUNet(nn.Module):
         return out
 
 
+class QuarterUNet(nn.Module):
+    """The fast form's network: `(N, c_in, H, W)` features at a quarter of the frame's
+    resolution -> `(N, c_out, H, W)`, H and W multiples of 4; width `ndf`. Plain 3x3
+    convolutions with ELU at 1/4, 1/8 and 1/16 of the resolution, skips at 1/4 and 1/8.
+    Not partial convolutions: their mask arithmetic costs as much as the convolutions at
+    these widths, and each input cell already carries its share of valid pixels."""
+
+    def __init__(self, ndf: int = 8, c_in: int = FAST_FEATURES, c_out: int = FAST_OUTPUTS) -> None:
+        super().__init__()
+        self.ndf = ndf
+        c1, c2 = ndf, 2 * ndf
+        self.enc1_1 = nn.Conv2d(c_in, c1, 3, padding=1)
+        self.enc1_2 = nn.Conv2d(c1, c1, 3, padding=1)
+        self.enc2_1 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
+        self.enc2_2 = nn.Conv2d(c2, c2, 3, padding=1)
+        self.enc3_1 = nn.Conv2d(c2, c2, 3, stride=2, padding=1)
+        self.enc3_2 = nn.Conv2d(c2, c2, 3, padding=1)
+        self.dec2 = nn.Conv2d(2 * c2, c2, 3, padding=1)
+        self.dec1 = nn.Conv2d(c2 + c1, c1, 3, padding=1)
+        self.out = nn.Conv2d(c1, c_out, 1)
+        nn.init.zeros_(self.out.weight)
+        if self.out.bias is not None:  # it has one (the default)
+            nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        skip1 = F.elu(self.enc1_2(F.elu(self.enc1_1(x))))  # (N, ndf, H, W)
+        skip2 = F.elu(self.enc2_2(F.elu(self.enc2_1(skip1))))  # (N, 2ndf, H/2, W/2)
+        out = F.elu(self.enc3_2(F.elu(self.enc3_1(skip2))))  # (N, 2ndf, H/4, W/4)
+        out = F.elu(self.dec2(torch.cat((_up(out), skip2), 1)))
+        out = F.elu(self.dec1(torch.cat((_up(out), skip1), 1)))
+        return self.out(out)
+
+
 def neighbours(x: Tensor, radius: int = FILTER_RADIUS) -> Tensor:
     """The values of each pixel's (2r+1)^2 window, zero beyond the border: `(N, 1, H, W)` ->
     `(N, (2r+1)^2, H, W)`, window row-major (the centre is channel (2r+1)^2 // 2). A
@@ -347,6 +403,14 @@ def disparity_smooth(
     are averaged, so nothing crosses an invalid gap, however thin. `depth`, `mask`
     `(N, 1, H, W)` metres; `fb` `(N, 1, 1, 1)` or a scalar tensor, f (px) x baseline (m)."""
     disp = fb / depth.clamp(min=0.05) * mask  # (N, 1, H, W) pixels
+    disp = smooth_disparity(disp, mask, passes, sigma_px)
+    return fb / disp.clamp(min=1e-6) * mask
+
+
+def smooth_disparity(
+    disp: Tensor, mask: Tensor, passes: int = CHAIN_PASSES, sigma_px: float = CHAIN_SIGMA_PX
+) -> Tensor:
+    """`disparity_smooth` on disparity itself: `(N, 1, H, W)` pixels -> the same."""
     mask_p = F.pad(mask, (1, 1, 1, 1))
     both_valid = [mask * _shifted(mask_p, dy, dx) for dy, dx in _HALF_OFFSETS]
     inv_sigma = 1.0 / sigma_px
@@ -360,12 +424,15 @@ def disparity_smooth(
             total = total + weight + back
             weighted = weighted + weight * other + back * _shifted(disp_p, -dy, -dx)
         disp = weighted / total.clamp(min=1e-6) * mask
-    return fb / disp.clamp(min=1e-6) * mask
+    return disp
 
 
-def _fb(depth: Tensor) -> Tensor:
-    """f · baseline of a D415 at the width of `depth` `(N, 1, H, W)`: `(N, 1, 1, 1)`; a
-    tensor, so that an exported graph keeps W dynamic."""
+def _fb(depth: Tensor, full_width: int | None = None) -> Tensor:
+    """f · baseline of a D415 at the width of `depth` `(N, 1, H, W)`, or at `full_width`
+    for a crop of a wider frame: `(N, 1, 1, 1)`; a tensor of the input's width, so that an
+    exported graph keeps W dynamic."""
+    if full_width is not None:
+        return torch.full_like(depth[:, :, :1, :1], full_width * D415_FB_PER_WIDTH)
     return torch.ones_like(depth[:, :, :1, :]).sum(-1, keepdim=True) * D415_FB_PER_WIDTH
 
 
@@ -395,6 +462,54 @@ def edge_guard(out: Tensor, base: Tensor, depth: Tensor, mask: Tensor) -> Tensor
     return torch.where(held, clamped, out) * mask
 
 
+SORT4 = _sorting_network(4)  # 5 pairs
+# the fast form's upsampling: for each pixel of a 2x2 block (`pixel_unshuffle`'s order: top
+# left, top right, bottom left, bottom right), the half-resolution estimates it mixes: its own
+# block's, and the blocks beside, above or below and diagonally towards its corner
+_CANDIDATES = tuple(
+    offset
+    for a, b in ((0, 0), (0, 1), (1, 0), (1, 1))
+    for offset in ((0, 0), (2 * a - 1, 0), (0, 2 * b - 1), (2 * a - 1, 2 * b - 1))
+)
+
+
+def _block_median(values: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """The median of each 2x2 block's valid pixels (the mean of the middle two of an even
+    count), from `(N, 4, H, W)` values and validity (`pixel_unshuffle`d): `(N, 1, H, W)`
+    median, 0 where none is valid, and the valid count. Unlike the mean, a block of three
+    pixels on a surface and one flying pixel gives the surface."""
+    v = [torch.where(valid[:, k : k + 1] > 0, values[:, k : k + 1], 1e4) for k in range(4)]
+    for i, j in SORT4:
+        v[i], v[j] = torch.minimum(v[i], v[j]), torch.maximum(v[i], v[j])
+    count = valid.sum(1, keepdim=True)
+    low = torch.div(count - 1, 2, rounding_mode="floor")
+    high = torch.div(count, 2, rounding_mode="floor")
+    middle = torch.zeros_like(count)
+    for k, value in enumerate(v):
+        middle = middle + value * ((low == k).to(count.dtype) + (high == k).to(count.dtype))
+    return 0.5 * middle * (count > 0).to(count.dtype), count
+
+
+def _quarter_features(disp2: Tensor, base2: Tensor, mask2: Tensor, count: Tensor) -> Tensor:
+    """The fast form's network input from half-resolution disparity `disp2`, its smoothed
+    `base2`, validity `mask2` and valid pixels per block `count` (0-4), all `(N, 1, H, W)`:
+    `(N, FAST_FEATURES, H/2, W/2)`: the mean smoothed disparity (scaled to about 1), the mean
+    absolute residual to it (the noise), the share of valid pixels, the disparity range (an
+    edge), the share of valid blocks, and each of the cell's four half-resolution pixels'
+    smoothed disparity and residual against that mean (the detail the mean hides)."""
+    valid2 = F.avg_pool2d(mask2, 2)
+    norm = valid2.clamp(min=0.25)
+    mean = F.avg_pool2d(base2 * mask2, 2) / norm
+    noise = F.avg_pool2d((disp2 - base2).abs() * mask2, 2) / norm
+    high = F.max_pool2d(base2 * mask2, 2)
+    low = -F.max_pool2d(-(base2 * mask2 + (1.0 - mask2) * 1e3), 2)
+    span = (high - low).clamp(min=0.0, max=50.0) * (valid2 > 0).to(disp2.dtype)
+    share = F.avg_pool2d(count, 2) * 0.0625
+    shape = F.pixel_unshuffle((base2 - _up(mean)) * mask2, 2).clamp(min=-5.0, max=5.0)
+    residual = F.pixel_unshuffle((disp2 - base2) * mask2, 2).clamp(min=-5.0, max=5.0)
+    return torch.cat((mean * 0.05, noise, share, span * 0.1, valid2, shape, residual), 1)
+
+
 def _mean_depth(depth: Tensor, mask: Tensor) -> Tensor:
     """Each image's mean valid depth `(N, 1, 1, 1)`, 1 m for an empty image."""
     count = mask.sum((2, 3), keepdim=True)
@@ -412,6 +527,11 @@ class DenoiserNet(nn.Module):
         if form not in FORMS:
             raise ValueError(f"unknown network form {form!r} (known: {', '.join(FORMS)})")
         self.form = form
+        self.multiple = FAST_MULTIPLE if form == "fast" else MULTIPLE
+        self.net: PartialUNet | QuarterUNet
+        if form == "fast":
+            self.net = QuarterUNet(ndf)  # its output layer starts at zero
+            return
         k = (2 * FILTER_RADIUS + 1) ** 2
         c_in, c_out = {
             "direct": (1, 1), "residual": (1, 1), "filtered": (2, k),
@@ -421,10 +541,12 @@ class DenoiserNet(nn.Module):
         if form != "direct":  # start as the identity (residual) or the filter (filtered)
             nn.init.zeros_(self.net.dec1_1.conv.weight)
 
-    def forward(self, depth: Tensor, mask: Tensor) -> Tensor:
+    def forward(self, depth: Tensor, mask: Tensor, full_width: int | None = None) -> Tensor:
+        """`full_width`: the width of the frame `depth` was cropped from (training crops);
+        none for a whole frame, as in the exported graph."""
         h, w = depth.shape[-2], depth.shape[-1]
-        pad_h = (MULTIPLE - h % MULTIPLE) % MULTIPLE
-        pad_w = (MULTIPLE - w % MULTIPLE) % MULTIPLE
+        pad_h = (self.multiple - h % self.multiple) % self.multiple
+        pad_w = (self.multiple - w % self.multiple) % self.multiple
         depth_p = F.pad(depth, (0, pad_w, 0, pad_h))
         mask_p = F.pad(mask, (0, pad_w, 0, pad_h))
         if self.form == "direct":
@@ -435,8 +557,11 @@ class DenoiserNet(nn.Module):
             out = depth_p + mask_p * s * RESIDUAL_SCALE * correction
         elif self.form == "filtered":
             out = self._filtered(depth_p, mask_p)
+        elif self.form == "fast":  # f · b of the unpadded width, as below
+            out = self._fast(depth_p, mask_p, _fb(depth, full_width))
         else:  # the unpadded width's f · b
-            out = self._chain(depth_p, mask_p, _fb(depth), guard=self.form == "guarded")
+            fb = _fb(depth, full_width)
+            out = self._chain(depth_p, mask_p, fb, guard=self.form == "guarded")
         return out[..., :h, :w]
 
     def _chain(self, depth: Tensor, mask: Tensor, fb: Tensor, guard: bool) -> Tensor:
@@ -462,6 +587,38 @@ class DenoiserNet(nn.Module):
             residual = out[:, 10:11] * scale
             denoised = (base + moved + blends + residual) * mask
             return edge_guard(denoised, base, depth, mask) if guard else denoised
+
+    def _fast(self, depth: Tensor, mask: Tensor, fb: Tensor) -> Tensor:
+        fp32 = torch.autocast(device_type=depth.device.type, enabled=False)
+        with fp32:
+            depth, mask = depth.float(), mask.float()
+            disp = fb / depth.clamp(min=0.05) * mask  # (N, 1, H, W) pixels
+            block_disp = F.pixel_unshuffle(disp, 2)  # (N, 4, H/2, W/2): each 2x2 block
+            disp2, count = _block_median(block_disp, F.pixel_unshuffle(mask, 2))
+            mask2 = (count > 0).to(disp.dtype)
+            base2 = smooth_disparity(disp2, mask2, FAST_PASSES)  # (N, 1, H/2, W/2)
+            x = _quarter_features(disp2, base2, mask2, count)
+        out = self.net(x)  # (N, FAST_OUTPUTS, H/4, W/4)
+        with fp32:
+            out = out.float()
+            residual = F.interpolate(out[:, :1], scale_factor=2.0, mode="bilinear", align_corners=False)  # fmt: skip
+            estimate = (base2 + residual) * mask2  # (N, 1, H/2, W/2) pixels
+            # the logits, range and keep need no interpolation; split and mapped at a quarter
+            # of the resolution, where that costs a quarter
+            logits = _up(out[:, 1:5])
+            inv_range = _up(torch.exp(-out[:, 5:6]) / CHAIN_SIGMA_PX)
+            keep = _up(torch.sigmoid(out[:, 6:7] + FAST_KEEP_BIAS))
+            est_p, mask_p = F.pad(estimate, (1, 1, 1, 1)), F.pad(mask2, (1, 1, 1, 1))
+            # (N, corner, candidate, H/2, W/2): all 16 at once, a few large operators
+            values = torch.cat([_shifted(est_p, dy, dx) for dy, dx in _CANDIDATES], 1).unflatten(1, (4, 4))  # fmt: skip
+            valid = torch.cat([_shifted(mask_p, dy, dx) for dy, dx in _CANDIDATES], 1).unflatten(1, (4, 4))  # fmt: skip
+            own = block_disp.unsqueeze(2)  # (N, 4, 1, H/2, W/2): each corner's measurement
+            closeness = torch.square((own - values) * inv_range.unsqueeze(1))
+            scores = logits.unsqueeze(1) - closeness - 1e4 * (1.0 - valid)
+            mixed = (torch.softmax(scores, dim=2) * values).sum(2)  # (N, 4, H/2, W/2)
+            corners = mixed + keep * (block_disp - mixed)
+            disp_out = F.pixel_shuffle(corners, 2)  # (N, 1, H, W)
+            return fb / disp_out.clamp(min=1e-3) * mask
 
     def _filtered(self, depth: Tensor, mask: Tensor) -> Tensor:
         # the filter and the final sum stay in float32 under bf16 autocast: bfloat16 keeps
@@ -490,8 +647,9 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def count_macs(model: PartialUNet, height: int, width: int) -> int:
-    """Multiply-accumulates of the learned convolutions for one `(1, 1, H, W)` input."""
+def count_macs(model: PartialUNet | DenoiserNet, height: int, width: int) -> int:
+    """Multiply-accumulates of the learned convolutions for one `(1, 1, H, W)` input: of a
+    U-Net given that input, or of a whole `DenoiserNet` given an `(H, W)` frame."""
     macs = 0
 
     def hook(module: nn.Module, inputs: tuple[Tensor, ...], output: object) -> None:
@@ -500,18 +658,22 @@ def count_macs(model: PartialUNet, height: int, width: int) -> int:
         weight = module.weight
         if not isinstance(out, Tensor) or not isinstance(weight, Tensor):
             raise TypeError(f"unexpected module output or weight in {type(module).__name__}")
-        macs += out.shape[-2] * out.shape[-1] * weight.numel()
+        macs += out.shape[0] * out.shape[-2] * out.shape[-1] * weight.numel()
 
+    net = model.net if isinstance(model, DenoiserNet) else model
     handles = [
         m.register_forward_hook(hook)
-        for m in model.modules()
+        for m in net.modules()
         if isinstance(m, PartialConv2d | nn.Conv2d)
     ]
     try:
         with torch.no_grad():
             model.eval()
-            c_in = model.enc1_1.conv.weight.shape[1]
-            model(torch.ones(1, c_in, height, width), torch.ones(1, 1, height, width))
+            if isinstance(model, DenoiserNet):
+                model(torch.full((1, 1, height, width), 2.0), torch.ones(1, 1, height, width))
+            else:
+                c_in = model.enc1_1.conv.weight.shape[1]
+                model(torch.ones(1, c_in, height, width), torch.ones(1, 1, height, width))
     finally:
         for h in handles:
             h.remove()

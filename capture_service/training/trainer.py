@@ -149,7 +149,7 @@ class Validation:
 
     def __init__(self, crop: tuple[int, int] = (256, 320)) -> None:
         renderer = WorldRenderer()
-        self.frames: list[tuple[str, torch.Tensor, torch.Tensor]] = []
+        self.frames: list[tuple[str, torch.Tensor, torch.Tensor, int]] = []
         seed = VALIDATION_SEED_BASE
         for family in VALIDATION_FAMILIES:
             for noise in VALIDATION_NOISE * 3:
@@ -165,6 +165,7 @@ class Validation:
                         f"{family}/{noise}",
                         torch.from_numpy(d)[None, None],
                         torch.from_numpy(t)[None, None],
+                        w,
                     )
                 )
 
@@ -173,9 +174,9 @@ class Validation:
         pixels = 0
         model.eval()
         with torch.no_grad():
-            for _, d, t in self.frames:
+            for _, d, t, full_width in self.frames:
                 m = (d > 0).float()
-                out = model(d, m) * m
+                out = model(d, m, full_width) * m
                 valid = (m > 0) & (t > 0)
                 em, er = (out - t)[valid].double(), (d - t)[valid].double()
                 abs_m += float(em.abs().sum())
@@ -201,7 +202,7 @@ def supervised_loss(
     `flying_weight` times the mean over those that do (more than `FLYING_M` off). Errors are
     divided by `huber_m`, so one flying pixel pulls no harder than any pixel that is off by
     more than that. Also the plain L1, for the log."""
-    pred = model(b.depth, b.mask).float()
+    pred = model(b.depth, b.mask, b.full_width).float()
     valid = b.mask * (b.truth > 0).float()
     weight = loss_weights(b.mask, b.truth) * valid
     flying = ((b.depth - b.truth).abs() > FLYING_M).float()
@@ -234,7 +235,7 @@ def self_supervised_step(terms: tuple[str, ...]) -> Callable[[DenoiserNet, Batch
     )
 
     def step(model: DenoiserNet, b: Batch) -> dict[str, torch.Tensor]:
-        pred = model(b.depth, b.mask).float() * b.mask
+        pred = model(b.depth, b.mask, b.full_width).float() * b.mask
         return dict(loss(pred, b.depth, b.mask, b.images, b.K, b.T_rig_camera))
 
     return step
