@@ -135,6 +135,9 @@ class DenoiserStatus(_Section):
     skipped: int | None = None
     errors: int | None = None
     latency_ms_p50: float | None = None
+    offered_fps: float | None = None  # sets per second offered, over the last few seconds
+    fps_by_camera: dict[str, float] | None = None  # frames denoised per second, the same
+    keeping_up: bool | None = None  # at least 90 % of the sets offered are denoised
     # raw and denoised: mae_mm, rmse_mm
     error_vs_truth: dict[str, dict[str, float | None]] | None = None
     isolation: str | None = None
@@ -365,4 +368,12 @@ def stats_line(status: ServiceStatus, publish_latency_ms: list[float]) -> str:
         den = (err.get("denoised") or {}).get("mae_mm")
         if raw is not None and den is not None:
             line += f", MAE vs truth raw {raw:.1f} mm -> denoised {den:.1f} mm"
+        if d.fps_by_camera:
+            rates = " ".join(f"{cam} {fps:.1f}" for cam, fps in d.fps_by_camera.items())
+            line += f", fps {rates}"
+        if d.keeping_up is False:
+            line += (
+                f" of {d.offered_fps or 0:.1f} sets/s offered: cannot keep up (a faster "
+                "model, more denoiser.workers or a GPU)"
+            )
     return line

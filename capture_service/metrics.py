@@ -186,6 +186,22 @@ class StatusCollector(Collector):
         if value is not None:
             latency.add_metric([rig, "0.5"], value)
         yield latency
+        fps = GaugeMetricFamily(
+            f"{PREFIX}_denoiser_fps",
+            "Depth frames denoised per second over the last few seconds, per camera.",
+            labels=["rig", "camera"],
+        )
+        for camera, rate in (den.fps_by_camera or {}).items():
+            fps.add_metric([rig, camera], rate)
+        yield fps
+        if den.keeping_up is not None:
+            keeping = GaugeMetricFamily(
+                f"{PREFIX}_denoiser_keeping_up",
+                "1 while at least 90 % of the sets offered are denoised.",
+                labels=["rig"],
+            )
+            keeping.add_metric([rig], 1.0 if den.keeping_up else 0.0)
+            yield keeping
 
     @staticmethod
     def _recorder(rec: RecorderStatus, rig: str) -> Iterator[Metric]:

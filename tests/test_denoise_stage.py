@@ -12,7 +12,7 @@ from conftest import endpoint, free_port, wait_until
 from test_service_e2e import Collector, published_counts
 
 from capture_service.client import CaptureClient
-from capture_service.denoise import SHIPPED_MODEL
+from capture_service.denoise import FULL_MODEL, SHIPPED_MODEL
 from capture_service.denoise.baselines import BilateralDenoiser
 from capture_service.denoise.runtime import Denoiser
 from capture_service.denoise.stage import DenoiseStage
@@ -63,6 +63,37 @@ def test_several_workers_keep_consistent_statistics():
     status = stage.status()
     assert status["sets_in"] == 400 and status["frames_done"] == 3 * status["sets_done"]
     assert status["errors"] == 0 and status["latency_ms_p50"] > 0
+
+
+def _feed(stage: DenoiseStage, sets: list[FrameSet], fps: float) -> None:
+    start = time.monotonic()
+    for k, fs in enumerate(sets):
+        time.sleep(max(0.0, start + k / fps - time.monotonic()))
+        stage.submit(fs)
+
+
+def test_the_status_gives_each_cameras_rate_and_whether_the_stage_keeps_up():
+    """Fed at 20 sets a second, a denoiser that takes a few ms per frame serves every set:
+    each camera's rate is about 20 and the stage keeps up. The full model, hundreds of ms a
+    frame, serves a few: its rate is far below, and the status says it does not keep up."""
+    fast = DenoiseStage(BilateralDenoiser(), lambda *a: None)
+    try:
+        _feed(fast, _sets(40), fps=20)
+        status = fast.status()
+    finally:
+        fast.close()
+    assert status["keeping_up"] is True
+    assert set(status["fps_by_camera"]) == {"a", "b"}
+    assert all(15 < r < 25 for r in status["fps_by_camera"].values()), status
+    assert 15 < status["offered_fps"] < 25
+    slow = DenoiseStage(Denoiser(FULL_MODEL, warmup_shape=(360, 640)), lambda *a: None)
+    try:
+        _feed(slow, _sets(40), fps=20)
+        status = slow.status()
+    finally:
+        slow.close()
+    assert status["keeping_up"] is False
+    assert all(r < 10 for r in status["fps_by_camera"].values()), status
 
 
 @pytest.mark.slow

@@ -37,7 +37,8 @@ WIRE = {
              "problems": [{"camera": "cam1", "kind": "free_running", "message": "cam1 free-runs"}]},
     "denoiser": {"enabled": True, "model": "d415@abc", "providers": ["cpu"], "sets_in": 300,
                  "sets_done": 120, "frames_done": 480, "skipped": 180, "errors": 0,
-                 "latency_ms_p50": 61.0,
+                 "latency_ms_p50": 61.0, "offered_fps": 30.0,
+                 "fps_by_camera": {"cam0": 12.0, "cam1": 11.5}, "keeping_up": False,
                  "error_vs_truth": {"raw": {"mae_mm": 8.25, "rmse_mm": 12.0},
                                     "denoised": {"mae_mm": 3.5, "rmse_mm": 5.0}}},
     "ros2": {"enabled": False, "errors": 0},
@@ -81,7 +82,12 @@ def test_the_stats_line_says_what_each_stage_did():
     assert "partial 2 dropped 0" in line and "publish latency p50/p99 2.0/" in line
     assert "recorded 290 sets, dropped 10 (stopped)" in line
     assert "denoised 120 sets, skipped 180, MAE vs truth raw 8.2 mm -> denoised 3.5 mm" in line
+    assert "fps cam0 12.0 cam1 11.5 of 30.0 sets/s offered: cannot keep up" in line
     assert "viewer" not in line
+    keeping = copy.deepcopy(WIRE)
+    keeping["denoiser"].update(keeping_up=True, fps_by_camera={"cam0": 29.8, "cam1": 29.9})
+    line = stats_line(ServiceStatus.from_wire(keeping), [])
+    assert "fps cam0 29.8 cam1 29.9" in line and "keep up" not in line
     quiet = {**WIRE, "denoiser": {"enabled": False}, "recorder": {"state": "off"}}
     line = stats_line(ServiceStatus.from_wire(quiet), [])
     assert line.endswith("publish latency p50/p99 -")

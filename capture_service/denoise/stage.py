@@ -36,6 +36,25 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 WORKER_NICE = 10
+RATE_WINDOW_S = 5.0  # the rates in the status are over this much of the recent past
+KEEPING_UP = 0.9  # the stage keeps up while it denoises this share of the sets offered
+
+
+class RecentRate:
+    """Events per second over the last `RATE_WINDOW_S` (at most `keep` events remembered)."""
+
+    def __init__(self, keep: int = 2000) -> None:
+        self._times: deque[float] = deque(maxlen=keep)
+
+    def add(self, t: float) -> None:
+        self._times.append(t)
+
+    def rate(self, now: float) -> float:
+        recent = [t for t in self._times if now - t <= RATE_WINDOW_S]
+        if len(recent) < 2:
+            return 0.0
+        # over the window, or since the first event when the stage is younger than that
+        return len(recent) / max(min(RATE_WINDOW_S, now - self._times[0]), 1e-3)
 
 
 class DepthDenoiser(Protocol):
@@ -88,6 +107,9 @@ class DenoiseStats:
     frames_done: int = 0
     errors: int = 0
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=300))
+    offered: RecentRate = field(default_factory=RecentRate)
+    denoised: RecentRate = field(default_factory=RecentRate)  # sets
+    by_camera: dict[str, RecentRate] = field(default_factory=dict)  # frames
     raw_error: ErrorStats = field(default_factory=ErrorStats)
     denoised_error: ErrorStats = field(default_factory=ErrorStats)
 
@@ -110,6 +132,8 @@ class DenoiseStage:
     def submit(self, fs: FrameSet) -> None:
         """Offer the newest set (never blocks). An older set still waiting is skipped."""
         self._newest.offer("rig", fs)  # counts what was offered and what it skipped
+        with self._stats_lock:
+            self.stats.offered.add(time.monotonic())
 
     def close(self, timeout_s: float = 10.0) -> None:
         self._newest.close()
@@ -131,6 +155,7 @@ class DenoiseStage:
                     log.exception("%s: denoising frame %d failed", frame.camera, frame.frame_number)
             with self._stats_lock:
                 self.stats.sets_done += 1
+                self.stats.denoised.add(time.monotonic())
 
     def _denoise_frame(self, frame: Frame, fs: FrameSet) -> None:
         t0 = time.perf_counter()
@@ -147,6 +172,7 @@ class DenoiseStage:
             )
         with self._stats_lock:
             self.stats.frames_done += 1
+            self.stats.by_camera.setdefault(frame.camera, RecentRate()).add(time.monotonic())
             self.stats.latency_ms.append(t_ms)
             if errors is not None:
                 self.stats.raw_error.add(errors[0])
@@ -160,6 +186,9 @@ class DenoiseStage:
                 "frames_done": st.frames_done, "skipped": self._newest.skipped, "errors": st.errors,
             }  # fmt: skip
             latency = list(st.latency_ms)
+            now = time.monotonic()
+            offered, done = st.offered.rate(now), st.denoised.rate(now)
+            fps = {cam: round(r.rate(now), 2) for cam, r in sorted(st.by_camera.items())}
             error_vs_truth = {"raw": st.raw_error.summary(), "denoised": st.denoised_error.summary()}  # fmt: skip
         return {
             "enabled": True,
@@ -167,6 +196,11 @@ class DenoiseStage:
             "providers": self.denoiser.providers,
             **counts,
             "latency_ms_p50": percentile(latency, 50),
+            # the last few seconds: what the rig offered, what each camera got denoised, and
+            # whether that is (nearly) every set
+            "offered_fps": round(offered, 2),
+            "fps_by_camera": fps,
+            "keeping_up": offered == 0.0 or done >= KEEPING_UP * offered,
             "error_vs_truth": error_vs_truth,
         }
 
