@@ -96,7 +96,12 @@ def cpu_seconds_by_nice(pid: int) -> dict[str, float]:
     """CPU seconds so far of each thread of `pid`, summed by whether the thread runs niced."""
     tick = os.sysconf("SC_CLK_TCK")
     out = {"niced": 0.0, "not_niced": 0.0}
-    for task in Path(f"/proc/{pid}/task").iterdir():
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:  # the process ended
+        return out
+    # (a thread that ends between two samples takes its CPU time with it)
+    for task in tasks:
         try:
             fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:  # the thread ended
@@ -178,9 +183,9 @@ def run_case(denoiser: str, seconds: float, record: bool = False) -> dict[str, o
         after_capture.append((m["t_pub_ns"] - raw[1]) / 1e6)
         inference.append(float(m["t_denoise_ms"]))
     per_camera = len(steady) / window / 4
-    by_camera: dict[str, int] = defaultdict(int)
+    by_camera: dict[str, int] = {camera: 0 for camera, _ in raw_pub}  # none denoised counts
     for m in steady:
-        by_camera[m["camera"]] += 1
+        by_camera[m["camera"]] = by_camera.get(m["camera"], 0) + 1
     recorded = [line for line in err.splitlines() if "| recorded " in line]
     return {
         "seconds": round(window, 1),

@@ -371,6 +371,8 @@ def stats_line(status: ServiceStatus, publish_latency_ms: list[float]) -> str:
         if d.fps_by_camera:
             rates = " ".join(f"{cam} {fps:.1f}" for cam, fps in d.fps_by_camera.items())
             line += f", fps {rates}"
+        elif d.keeping_up is False:  # offered sets and nothing denoised yet
+            line += ", fps -"
         if d.keeping_up is False:
             line += (
                 f" of {d.offered_fps or 0:.1f} sets/s offered: cannot keep up (a faster "

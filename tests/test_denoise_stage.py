@@ -22,9 +22,9 @@ MODEL_ID = f"{SHIPPED_MODEL.stem}@"
 INTR = Intrinsics(640, 360, 500, 500, 320, 180)
 
 
-def _sets(count: int, cameras: tuple[str, ...] = ("a", "b")) -> list[FrameSet]:
-    depth = np.full((360, 640), 1500, np.uint16)
-    ir = np.zeros((360, 640), np.uint8)
+def _sets(count: int, cameras: tuple[str, ...] = ("a", "b"), shape=(360, 640)) -> list[FrameSet]:
+    depth = np.full(shape, 1500, np.uint16)
+    ir = np.zeros(shape, np.uint8)
     return [
         FrameSet(k, 0, {c: Frame(c, c, depth, ir, 0.001, k, 0, 0, 0, INTR) for c in cameras})
         for k in range(count)
@@ -77,8 +77,8 @@ def test_the_status_gives_each_cameras_rate_and_whether_the_stage_keeps_up():
     each camera's rate is about 20 and the stage keeps up. The full model, hundreds of ms a
     frame, serves a few: its rate is far below, and the status says it does not keep up."""
     fast = DenoiseStage(BilateralDenoiser(), lambda *a: None)
-    try:
-        _feed(fast, _sets(40), fps=20)
+    try:  # small frames: well under a millisecond each, even niced on a busy host
+        _feed(fast, _sets(40, shape=(90, 160)), fps=20)
         status = fast.status()
     finally:
         fast.close()
@@ -94,6 +94,20 @@ def test_the_status_gives_each_cameras_rate_and_whether_the_stage_keeps_up():
         slow.close()
     assert status["keeping_up"] is False
     assert all(r < 10 for r in status["fps_by_camera"].values()), status
+
+
+def test_a_recent_rate_counts_intervals_and_forgets_beyond_its_window():
+    from capture_service.denoise.stage import RATE_WINDOW_S, RecentRate
+
+    rate = RecentRate()
+    assert rate.rate(100.0) == 0.0
+    for k in range(11):  # 11 events 0.1 s apart: 10 a second, however young
+        rate.add(100.0 + 0.1 * k)
+    assert rate.rate(101.0) == pytest.approx(10.0)
+    for k in range(11, 200):  # 20 s of history, then 10 a second over the window
+        rate.add(100.0 + 0.1 * k)
+    assert rate.rate(119.95) == pytest.approx(10.0, rel=0.05)
+    assert rate.rate(119.95 + RATE_WINDOW_S + 1) == 0.0  # nothing lately
 
 
 @pytest.mark.slow

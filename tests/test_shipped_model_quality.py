@@ -4,9 +4,9 @@ settings and under the simulator written apart from it; and holes stay holes. Th
 (the default on a CPU) must also keep the edge band no worse than raw; the full model must
 put flying pixels back (the fast one only must not make them worse).
 
-The edge band is not asserted: there the model is still worse than raw under rough noise
-and on the second simulator (benchmarks/results/quality_regions.md), the open part of the
-quality work. (The earlier d415_filtered fails the hole-rim check under d415_rough.) Small
+The full model's edge band is not asserted: there it is still worse than raw under rough
+noise and on the second simulator (benchmarks/results/quality_regions.md), the open part of
+the quality work. (The earlier d415_filtered fails the hole-rim check under d415_rough.) Small
 (a few views), so it runs in seconds: the full figures are benchmarks/quality_regions.py.
 """
 

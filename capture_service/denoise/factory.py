@@ -8,7 +8,7 @@ from pathlib import Path
 from capture_service.config import DenoiserConfig
 from capture_service.denoise import FULL_MODEL, GPU_PROVIDERS, SHIPPED_MODEL
 from capture_service.denoise.baselines import BilateralDenoiser
-from capture_service.denoise.runtime import Denoiser, gpu_available
+from capture_service.denoise.runtime import PROVIDERS, Denoiser, gpu_available
 from capture_service.denoise.stage import WORKER_NICE, DepthDenoiser
 
 __all__ = ["build_denoiser", "default_model"]
@@ -27,18 +27,32 @@ def build_denoiser(config: DenoiserConfig, frame_shape: tuple[int, int]) -> Dept
         from capture_service.denoise.realsense_filters import RealSenseFilterDenoiser
 
         return RealSenseFilterDenoiser()
-    model = config.model
-    if model is None:
-        model = default_model(config)
+    if config.model is not None:
+        return _load(config.model, config, frame_shape)
+    wanted = default_model(config)
+    # the full model only where it really runs on a GPU, else the fast one
+    for model in dict.fromkeys((wanted, SHIPPED_MODEL)):
         if not model.is_file():
-            # denoising is on by default: an install that lost its model still captures
-            log.warning(
-                "no denoising: the shipped model %s is missing (an incomplete install: "
-                "reinstall capture-service); name a model in denoiser.model, or pass "
-                "--no-denoise",
-                model,
-            )
-            return None
+            continue
+        denoiser = _load(model, config, frame_shape)
+        on_gpu = set(denoiser.providers) & {PROVIDERS[p] for p in GPU_PROVIDERS}
+        if model == FULL_MODEL and not on_gpu and SHIPPED_MODEL.is_file():
+            log.info(
+                "%s would run on %s, not a GPU: denoising with %s instead",
+                model.name, ", ".join(denoiser.providers), SHIPPED_MODEL.name,
+            )  # fmt: skip
+            continue
+        return denoiser
+    # denoising is on by default: an install that lost its model still captures
+    log.warning(
+        "no denoising: the shipped model %s is missing (an incomplete install: reinstall "
+        "capture-service); name a model in denoiser.model, or pass --no-denoise",
+        SHIPPED_MODEL,
+    )
+    return None
+
+
+def _load(model: Path, config: DenoiserConfig, frame_shape: tuple[int, int]) -> Denoiser:
     return Denoiser(
         model,
         engine=config.engine,
@@ -54,8 +68,9 @@ def build_denoiser(config: DenoiserConfig, frame_shape: tuple[int, int]) -> Dept
 
 
 def default_model(config: DenoiserConfig) -> Path:
-    """The shipped model a config that names none gets: the full one where onnxruntime has
-    one of the GPU providers the config asks for (it keeps up there), else the fast one."""
+    """The shipped model a config that names none asks for: the full one where onnxruntime
+    has one of the GPU providers the config asks for (it keeps up there), else the fast one.
+    (`build_denoiser` still takes the fast one if the full one then runs on the CPU.)"""
     wanted = [p for p in config.providers if p in GPU_PROVIDERS]
     if config.engine != "openvino" and wanted and gpu_available(wanted):
         return FULL_MODEL

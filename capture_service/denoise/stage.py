@@ -53,8 +53,10 @@ class RecentRate:
         recent = [t for t in self._times if now - t <= RATE_WINDOW_S]
         if len(recent) < 2:
             return 0.0
-        # over the window, or since the first event when the stage is younger than that
-        return len(recent) / max(min(RATE_WINDOW_S, now - self._times[0]), 1e-3)
+        if now - self._times[0] > RATE_WINDOW_S:  # the history covers the whole window
+            return len(recent) / RATE_WINDOW_S
+        # a younger stage: n events span n - 1 intervals
+        return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-3)
 
 
 class DepthDenoiser(Protocol):

@@ -49,7 +49,7 @@ FORM_DESCRIPTIONS["guarded"] = FORM_DESCRIPTIONS["chain"] + (
     "with a valid neighbour within 2 % of its depth stays within 2 % of the smoothed depth"
 )
 FORM_DESCRIPTIONS["fast"] = (
-    "each 2x2 block's valid pixels averaged in the disparity domain and smoothed there "
+    "each 2x2 block's median valid disparity, smoothed in the disparity domain "
     "(2 passes of the chain's smoother, at half resolution); a small network of plain "
     "convolutions at 1/4, 1/8 and 1/16 of the resolution corrects that estimate; an "
     "edge-aware upsampling brings back full resolution: each pixel takes a softmax-weighted "

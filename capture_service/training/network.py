@@ -36,7 +36,7 @@ crops other sizes).
   network learned to move every edge pixel. Unsupported edge pixels (flying ones) and
   everything off edges get the network's correction as in `chain`. Same weights as `chain`.
 - `fast`: the same idea at a fraction of the cost, for every frame of a rig on a few CPU
-  cores. Each 2x2 block's valid pixels are averaged in the disparity domain and smoothed
+  cores. Each 2x2 block's valid pixels give their median disparity, smoothed
   there (`FAST_PASSES` passes of the chain's smoother); a small network of plain
   convolutions (`QuarterUNet`) at a quarter of the resolution and below corrects that
   half-resolution estimate. Full resolution comes back by an edge-aware upsampling: each
@@ -494,9 +494,10 @@ def _quarter_features(disp2: Tensor, base2: Tensor, mask2: Tensor, count: Tensor
     """The fast form's network input from half-resolution disparity `disp2`, its smoothed
     `base2`, validity `mask2` and valid pixels per block `count` (0-4), all `(N, 1, H, W)`:
     `(N, FAST_FEATURES, H/2, W/2)`: the mean smoothed disparity (scaled to about 1), the mean
-    absolute residual to it (the noise), the share of valid pixels, the disparity range (an
-    edge), the share of valid blocks, and each of the cell's four half-resolution pixels'
-    smoothed disparity and residual against that mean (the detail the mean hides)."""
+    absolute residual to it (the noise), the valid pixels per cell / 16 (0-0.25, the scale it
+    was trained with), the disparity range (an edge), the share of valid blocks, and each of
+    the cell's four half-resolution pixels' smoothed disparity and residual against that
+    mean (the detail the mean hides)."""
     valid2 = F.avg_pool2d(mask2, 2)
     norm = valid2.clamp(min=0.25)
     mean = F.avg_pool2d(base2 * mask2, 2) / norm
@@ -606,7 +607,9 @@ class DenoiserNet(nn.Module):
             # the logits, range and keep need no interpolation; split and mapped at a quarter
             # of the resolution, where that costs a quarter
             logits = _up(out[:, 1:5])
-            inv_range = _up(torch.exp(-out[:, 5:6]) / CHAIN_SIGMA_PX)
+            # the range within e^±8 of its start: beyond, exp would overflow to inf and 0 · inf
+            # give NaN where a pixel equals a candidate
+            inv_range = _up(torch.exp(-out[:, 5:6].clamp(min=-8.0, max=8.0)) / CHAIN_SIGMA_PX)
             keep = _up(torch.sigmoid(out[:, 6:7] + FAST_KEEP_BIAS))
             est_p, mask_p = F.pad(estimate, (1, 1, 1, 1)), F.pad(mask2, (1, 1, 1, 1))
             # (N, corner, candidate, H/2, W/2): all 16 at once, a few large operators
@@ -614,7 +617,9 @@ class DenoiserNet(nn.Module):
             valid = torch.cat([_shifted(mask_p, dy, dx) for dy, dx in _CANDIDATES], 1).unflatten(1, (4, 4))  # fmt: skip
             own = block_disp.unsqueeze(2)  # (N, 4, 1, H/2, W/2): each corner's measurement
             closeness = torch.square((own - values) * inv_range.unsqueeze(1))
-            scores = logits.unsqueeze(1) - closeness - 1e4 * (1.0 - valid)
+            # an invalid block never takes part: a fixed penalty would not do, as a far valid
+            # candidate's closeness can exceed it
+            scores = torch.where(valid > 0, logits.unsqueeze(1) - closeness, -1e9)
             mixed = (torch.softmax(scores, dim=2) * values).sum(2)  # (N, 4, H/2, W/2)
             corners = mixed + keep * (block_disp - mixed)
             disp_out = F.pixel_shuffle(corners, 2)  # (N, 1, H, W)
