@@ -369,18 +369,27 @@ def masked_median3(depth: Tensor, mask: Tensor) -> Tensor:
     of an even count): `(N, 1, H, W)` -> `(N, 1, H, W)`, zero where `mask` is. A flying
     pixel has its surfaces on either side and lands on one of them. Sorted by a sorting
     network (`SORT9`) of elementwise min and max, the invalid ones last."""
-    d_n, m_n = window3(depth), window3(mask)
-    invalid = torch.full_like(depth, 1e4)
-    v = [torch.where(m > 0, d, invalid) for d, m in zip(d_n, m_n, strict=True)]
-    for i, j in SORT9:
+    middle, _ = _median_of_valid(window3(depth), window3(mask), SORT9)
+    return middle * mask
+
+
+def _median_of_valid(
+    values: list[Tensor], valid: list[Tensor], pairs: list[tuple[int, int]]
+) -> tuple[Tensor, Tensor]:
+    """Per pixel, the median of those of `values` whose `valid` is 1 (the mean of the middle
+    two of an even count; 0 where none is), and their count: sorted by the sorting network
+    `pairs` of elementwise min and max, the invalid ones last. All `(N, 1, H, W)`."""
+    invalid = torch.full_like(values[0], 1e4)
+    v = [torch.where(m > 0, d, invalid) for d, m in zip(values, valid, strict=True)]
+    for i, j in pairs:
         v[i], v[j] = torch.minimum(v[i], v[j]), torch.maximum(v[i], v[j])
-    count = torch.stack(m_n).sum(0)  # (N, 1, H, W), >= 1 at valid pixels
+    count = torch.stack(valid).sum(0)
     low = torch.div(count - 1, 2, rounding_mode="floor")
     high = torch.div(count, 2, rounding_mode="floor")
-    middle = torch.zeros_like(depth)
+    middle = torch.zeros_like(values[0])
     for k, value in enumerate(v):
-        middle = middle + value * ((low == k).to(depth.dtype) + (high == k).to(depth.dtype))
-    return 0.5 * middle * mask
+        middle = middle + value * ((low == k).to(value.dtype) + (high == k).to(value.dtype))
+    return 0.5 * middle * (count > 0).to(count.dtype), count
 
 
 def erosions(mask: Tensor, levels: int = CHAIN_RIM_LEVELS) -> Tensor:
@@ -478,16 +487,9 @@ def _block_median(values: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
     count), from `(N, 4, H, W)` values and validity (`pixel_unshuffle`d): `(N, 1, H, W)`
     median, 0 where none is valid, and the valid count. Unlike the mean, a block of three
     pixels on a surface and one flying pixel gives the surface."""
-    v = [torch.where(valid[:, k : k + 1] > 0, values[:, k : k + 1], 1e4) for k in range(4)]
-    for i, j in SORT4:
-        v[i], v[j] = torch.minimum(v[i], v[j]), torch.maximum(v[i], v[j])
-    count = valid.sum(1, keepdim=True)
-    low = torch.div(count - 1, 2, rounding_mode="floor")
-    high = torch.div(count, 2, rounding_mode="floor")
-    middle = torch.zeros_like(count)
-    for k, value in enumerate(v):
-        middle = middle + value * ((low == k).to(count.dtype) + (high == k).to(count.dtype))
-    return 0.5 * middle * (count > 0).to(count.dtype), count
+    return _median_of_valid(
+        [values[:, k : k + 1] for k in range(4)], [valid[:, k : k + 1] for k in range(4)], SORT4
+    )
 
 
 def _quarter_features(disp2: Tensor, base2: Tensor, mask2: Tensor, count: Tensor) -> Tensor:
