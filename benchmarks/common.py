@@ -32,6 +32,15 @@ def write_report(report: dict[str, Any], out: Path | None) -> None:
         out.write_text(text + "\n")
 
 
+def write_results(report: dict[str, Any], text: str, out: Path | None) -> None:
+    """Print the Markdown `text`; with `out`, write the report to OUT.json and the text to
+    OUT.md."""
+    print(text)
+    if out:
+        out.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
+        out.with_suffix(".md").write_text(text)
+
+
 def region_tables(results: dict[str, dict[str, Any]]) -> list[str]:
     """Markdown lines: per noise setting, a table of each method's MAE and RMSE by region with
     its bootstrap interval (`RegionScores.summary` per method)."""

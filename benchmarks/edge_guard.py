@@ -12,27 +12,23 @@ writes `edge_guard.json` and `edge_guard.md`. About 3 minutes on 2 cores with th
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import region_tables
+from common import region_tables, write_results
+from validation_regions import score_setting
 
-from capture_service.denoise.heldout_eval import TUNING_SEED_BASE, views
-from capture_service.denoise.regions import RegionScores, region_masks
+from capture_service.denoise.heldout_eval import TUNING_SEED_BASE
 from capture_service.sources.mock.worlds import TRAIN_NOISE, VALIDATION_FAMILIES, VALIDATION_NOISE
 from capture_service.training.export import load_checkpoint
-from capture_service.training.network import DenoiserNet, classical_chain, masked_median3
-
-METHODS = ("raw", "median", "smoother", "chain form", "guarded form")
+from capture_service.training.network import DenoiserNet
 
 
 def main() -> None:
@@ -51,25 +47,9 @@ def main() -> None:
         forms[form].load_state_dict(trained.state_dict())
     started = time.time()
     results: dict[str, dict[str, Any]] = {}
+    nets = {"chain form": forms["chain"], "guarded form": forms["guarded"]}
     for setting in args.noise:
-        scores = {m: RegionScores() for m in METHODS}
-        for v in views("tuning", args.worlds, args.cameras, (setting,), VALIDATION_FAMILIES, 1):
-            raw = v.frames[-1]
-            depth = torch.from_numpy(raw.astype(np.float32) / 1000)[None, None]
-            mask = (depth > 0).float()
-            with torch.no_grad():
-                outputs = {
-                    "raw": depth,
-                    "median": masked_median3(depth, mask),
-                    "smoother": classical_chain(depth, mask),
-                    "chain form": forms["chain"](depth, mask),
-                    "guarded form": forms["guarded"](depth, mask),
-                }
-            masks = region_masks(raw, v.truth)
-            for name, out in outputs.items():
-                mm = np.round(out[0, 0].numpy() * 1000).clip(0, 65535).astype(np.uint16)
-                scores[name].add(v.world, mm, v.truth, masks)
-        results[setting] = {m: s.summary(bootstrap=200) for m, s in scores.items()}
+        results[setting] = score_setting(nets, setting, args.worlds, args.cameras)
         print(
             setting, {m: round(r["edge_band"]["rmse_mm"], 2) for m, r in results[setting].items()}
         )
@@ -83,13 +63,7 @@ def main() -> None:
         "date": time.strftime("%Y-%m-%d"),
         "seconds": round(time.time() - started, 1),
     }
-    text = markdown(results, meta)
-    print(text)
-    if args.out:
-        args.out.with_suffix(".json").write_text(
-            json.dumps({"meta": meta, "results": results}, indent=1) + "\n"
-        )
-        args.out.with_suffix(".md").write_text(text)
+    write_results({"meta": meta, "results": results}, markdown(results, meta), args.out)
 
 
 def markdown(results: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:

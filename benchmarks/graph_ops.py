@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import platform
 import sys
 import tempfile
@@ -28,6 +27,8 @@ import torch
 from torch import Tensor
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import write_results
 
 from capture_service.denoise.runtime import Denoiser
 from capture_service.training import network
@@ -194,11 +195,7 @@ def main() -> None:
             "of": int(diff.size),
         },
     }
-    text = markdown(report)
-    print(text)
-    if args.out:
-        args.out.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
-        args.out.with_suffix(".md").write_text(text)
+    write_results(report, markdown(report), args.out)
 
 
 def markdown(report: dict[str, Any]) -> str:

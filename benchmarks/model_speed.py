@@ -25,6 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import write_results
+
 from capture_service.denoise.heldout_eval import views
 from capture_service.denoise.runtime import Denoiser
 from capture_service.sources.mock.worlds import VALIDATION_FAMILIES
@@ -84,11 +86,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "calls": args.calls,
         "rows": rows,
     }
-    text = markdown(report, base)
-    print(text)
-    if args.out:
-        args.out.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
-        args.out.with_suffix(".md").write_text(text)
+    write_results(report, markdown(report, base), args.out)
     return report
 
 

@@ -13,10 +13,10 @@ minute per model on 2 cores with the defaults.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import region_tables
+from common import region_tables, write_results
 
 from capture_service.denoise.heldout_eval import TUNING_SEED_BASE, views
 from capture_service.denoise.regions import RegionScores, region_masks
@@ -47,23 +47,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     started = time.time()
     results: dict[str, dict[str, Any]] = {}
     for setting in args.noise:
-        scores = {m: RegionScores() for m in ("raw", "median", "smoother", *nets)}
-        for v in views("tuning", args.worlds, args.cameras, (setting,), VALIDATION_FAMILIES, 1):
-            raw = v.frames[-1]
-            depth = torch.from_numpy(raw.astype(np.float32) / 1000)[None, None]
-            mask = (depth > 0).float()
-            with torch.no_grad():
-                outputs = {
-                    "raw": depth,
-                    "median": masked_median3(depth, mask),
-                    "smoother": classical_chain(depth, mask),
-                    **{name: net(depth, mask) for name, net in nets.items()},
-                }
-            masks = region_masks(raw, v.truth)
-            for name, out in outputs.items():
-                mm = np.round(out[0, 0].numpy() * 1000).clip(0, 65535).astype(np.uint16)
-                scores[name].add(v.world, mm, v.truth, masks)
-        results[setting] = {m: s.summary(bootstrap=200) for m, s in scores.items()}
+        results[setting] = score_setting(nets, setting, args.worlds, args.cameras)
         print(setting, {m: round(r["all"]["rmse_mm"], 2) for m, r in results[setting].items()})
     meta = {
         "models": [str(m) for m in args.models],
@@ -78,12 +62,36 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "seconds": round(time.time() - started, 1),
     }
     report = {"meta": meta, "results": results}
-    text = markdown(results, meta)
-    print(text)
-    if args.out:
-        args.out.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
-        args.out.with_suffix(".md").write_text(text)
+    write_results(report, markdown(results, meta), args.out)
     return report
+
+
+def score_setting(
+    nets: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]],
+    setting: str,
+    worlds: int,
+    cameras: int,
+) -> dict[str, Any]:
+    """Raw depth, the masked 3x3 median, the chain forms' smoother and each of `nets`
+    (`(depth, mask)` metres -> depth) on the validation views of one noise setting: each
+    method's `RegionScores.summary`, in that order."""
+    scores = {m: RegionScores() for m in ("raw", "median", "smoother", *nets)}
+    for v in views("tuning", worlds, cameras, (setting,), VALIDATION_FAMILIES, 1):
+        raw = v.frames[-1]
+        depth = torch.from_numpy(raw.astype(np.float32) / 1000)[None, None]
+        mask = (depth > 0).float()
+        with torch.no_grad():
+            outputs = {
+                "raw": depth,
+                "median": masked_median3(depth, mask),
+                "smoother": classical_chain(depth, mask),
+                **{name: net(depth, mask) for name, net in nets.items()},
+            }
+        masks = region_masks(raw, v.truth)
+        for name, out in outputs.items():
+            mm = np.round(out[0, 0].numpy() * 1000).clip(0, 65535).astype(np.uint16)
+            scores[name].add(v.world, mm, v.truth, masks)
+    return {m: s.summary(bootstrap=200) for m, s in scores.items()}
 
 
 def markdown(results: dict[str, dict[str, Any]], meta: dict[str, Any]) -> str:
