@@ -85,8 +85,11 @@ def test_replay_gives_back_the_same_colour_and_its_timing(recording: Path, tmp_p
         status = service.status().to_wire()
     finally:
         service.close()
-    assert status["cameras"]["cam0"]["color"]["published"] >= 12
     original = {s.set_id: s for s in RecordingReader(recording).sets()}
+    # the very first set may have gone without colour (no RGB frame near it yet)
+    recorded_colour = sum("cam0" in s.load_color() for s in original.values())
+    assert recorded_colour >= len(original) - 1 >= 11
+    assert status["cameras"]["cam0"]["color"]["published"] == recorded_colour
     replayed = list(RecordingReader(again).sets())
     assert sorted(s.set_id for s in replayed) == sorted(original)
     for s in replayed:
