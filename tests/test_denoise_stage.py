@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections import defaultdict
 
@@ -63,6 +64,43 @@ def test_several_workers_keep_consistent_statistics():
     status = stage.status()
     assert status["sets_in"] == 400 and status["frames_done"] == 3 * status["sets_done"]
     assert status["errors"] == 0 and status["latency_ms_p50"] > 0
+
+
+class _SlowFilter:
+    """A real denoiser held back per frame, noting which worker thread ran each frame."""
+
+    model_id, providers = "bilateral-slow", ["cpu"]
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds, self.inner, self.threads = seconds, BilateralDenoiser(), defaultdict(set)
+
+    def denoise(self, depth, depth_scale, camera=""):
+        time.sleep(self.seconds)
+        self.threads[camera].add(threading.current_thread().name)
+        return self.inner.denoise(depth, depth_scale, camera)
+
+
+def test_the_workers_share_a_sets_frames_and_every_started_set_is_denoised_whole():
+    den = _SlowFilter(0.1)
+    done: dict[int, list[str]] = defaultdict(list)
+    stage = DenoiseStage(den, lambda f, d, set_id, t, ms: done[set_id].append(f.camera), workers=2)
+    cameras = ("a", "b", "c", "d")
+    try:
+        first = _sets(1, cameras, shape=(90, 160))[0]
+        stage.submit(first)
+        assert wait_until(lambda: stage.status()["sets_done"] == 1, 10)
+        # one set, two workers: each took some of its four frames
+        assert set().union(*den.threads.values()) == {"denoise-0", "denoise-1"}
+        for fs in _sets(12, cameras, shape=(90, 160))[1:]:  # far faster than it can denoise
+            stage.submit(fs)
+            time.sleep(0.02)
+        assert wait_until(lambda: (s := stage.status())["sets_done"] + s["skipped"] == 12, 20)
+    finally:
+        stage.close()
+    status = stage.status()
+    assert status["skipped"] > 0 and status["frames_done"] == 4 * status["sets_done"]
+    assert 11 in done  # the newest set is always served
+    assert all(sorted(c) == list(cameras) for c in done.values()), dict(done)
 
 
 def _feed(stage: DenoiseStage, sets: list[FrameSet], fps: float) -> None:

@@ -273,12 +273,19 @@ class Denoiser:
             raise ValueError(f"depth must be (H, W) or (N, 1, H, W), got {depth_m.shape}")
         if not np.isfinite(batch).all():
             raise ValueError("depth has NaN or infinite values")
+        out = self._run_metres(batch, batch > 0)
+        return out if depth_m.ndim == 4 else out[0, 0]
+
+    def _run_metres(self, batch: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_]) -> npt.NDArray[np.float32]:  # fmt: skip
+        """The engine on finite `(N, 1, H, W)` metres with `valid` = batch > 0, clipped to the
+        card's range and zero where invalid."""
         lo, hi = self.card.depth_clip_m
-        mask = (batch > 0).astype(np.float32)
+        mask = valid.astype(np.float32)
         clipped = np.clip(batch, lo, hi) * mask
         out = self._engine.run(clipped, mask)
-        out = np.clip(out, lo, hi) * mask
-        return out if depth_m.ndim == 4 else out[0, 0]
+        np.clip(out, lo, hi, out=out)
+        out *= mask
+        return out
 
     def denoise(
         self, depth: npt.NDArray[np.uint16], depth_scale: float, camera: str = ""
@@ -286,11 +293,15 @@ class Denoiser:
         """A z16 depth map `(H, W)` in units of `depth_scale` metres -> denoised z16 `(H, W)`,
         zero exactly where the input is zero. The network keeps no state: `camera` is unused."""
         check_z16(depth)
-        metres = depth.astype(np.float32) * np.float32(depth_scale)
-        out = self.denoise_metres(metres)
-        units = np.rint(out / np.float32(depth_scale))
-        result = np.clip(units, 0, 65535).astype(np.uint16)
-        result[depth == 0] = 0
-        # a valid input pixel stays valid: a prediction that rounds to 0 becomes 1 unit
-        result[(depth > 0) & (result == 0)] = 1
+        valid = depth > 0
+        metres = depth.astype(np.float32)
+        metres *= np.float32(depth_scale)  # finite by construction: no check needed
+        units = self._run_metres(metres[None, None], valid[None, None])[0, 0]
+        units /= np.float32(depth_scale)
+        np.rint(units, out=units)
+        # a valid input pixel stays valid (a prediction that rounds to 0 becomes 1 unit), an
+        # invalid one stays 0
+        np.clip(units, 1, 65535, out=units)
+        result = units.astype(np.uint16)
+        result *= valid
         return result

@@ -2,7 +2,9 @@
 
 When inference is slower than capture, sets that were overtaken before a worker got to them
 are skipped (and counted); nothing queues up, so the raw streams keep their rate whatever
-the denoiser does.
+the denoiser does. A set once started is denoised whole, its frames shared among the
+workers: a subscriber gets every camera of the sets it gets denoised, each set in the time
+of a frame per worker rather than of all its frames in turn.
 """
 
 from __future__ import annotations
@@ -20,7 +22,6 @@ import numpy.typing as npt
 
 from capture_service.frames import Frame, FrameSet
 from capture_service.priority import lower_this_thread
-from capture_service.queues import NewestWins
 from capture_service.stats import percentile
 
 __all__ = [
@@ -75,6 +76,12 @@ class DepthDenoiser(Protocol):
 PublishDenoised = Callable[[Frame, npt.NDArray[np.uint16], int, int, float], None]
 
 
+# The error against the truth is measured on every other row and column: a quarter of the
+# pixels gives the same mean to well under a percent, at a quarter of the cost (on every
+# pixel it cost a quarter of the fast model's own time in the denoise workers).
+ERROR_STRIDE = 2
+
+
 @dataclass
 class ErrorStats:
     """Error against the clean depth (mock rig), millimetres, over pixels valid in both."""
@@ -85,9 +92,15 @@ class ErrorStats:
 
     @staticmethod
     def measure(estimate: npt.NDArray[np.uint16], truth: npt.NDArray[np.uint16], valid: npt.NDArray[np.bool_], mm_per_unit: float) -> tuple[float, float, int]:  # fmt: skip
-        """(sum of |error|, sum of error², pixels) of one frame."""
-        diff = (estimate[valid].astype(np.float64) - truth[valid].astype(np.float64)) * mm_per_unit
-        return float(np.abs(diff).sum()), float(np.square(diff).sum()), int(valid.sum())
+        """(sum of |error|, sum of error², pixels) over the `valid` pixels of one frame."""
+        # float32 and a mask product, not float64 of the selected pixels: a few times faster,
+        # and a z16 difference is exact in float32
+        diff = estimate.astype(np.float32)
+        diff -= truth
+        diff *= valid
+        flat = diff.ravel()
+        n = int(np.count_nonzero(valid))
+        return float(np.abs(flat).sum()) * mm_per_unit, float(flat @ flat) * mm_per_unit**2, n
 
     def add(self, measured: tuple[float, float, int]) -> None:
         self.abs_sum += measured[0]
@@ -116,11 +129,25 @@ class DenoiseStats:
     denoised_error: ErrorStats = field(default_factory=ErrorStats)
 
 
+class _SetProgress:
+    """How many frames of a started set are still being denoised (under the stats lock)."""
+
+    def __init__(self, frames: int) -> None:
+        self.remaining = frames
+
+
 class DenoiseStage:
     def __init__(self, denoiser: DepthDenoiser, publish: PublishDenoised, workers: int = 1) -> None:
         self.denoiser = denoiser
         self._publish = publish
-        self._newest: NewestWins[str, FrameSet] = NewestWins()  # one key: the rig
+        # the hand-off: the newest set not yet started (a newer one replaces it, counted as
+        # skipped), and the frames of started sets that no worker has taken yet
+        self._cond = threading.Condition()
+        self._waiting: FrameSet | None = None
+        self._frames: deque[tuple[Frame, FrameSet, _SetProgress]] = deque()
+        self._closed = False
+        self._offered = 0
+        self._skipped = 0
         self.stats = DenoiseStats()
         # several workers update the statistics and status() reads them from another thread
         self._stats_lock = threading.Lock()
@@ -133,31 +160,63 @@ class DenoiseStage:
 
     def submit(self, fs: FrameSet) -> None:
         """Offer the newest set (never blocks). An older set still waiting is skipped."""
-        self._newest.offer("rig", fs)  # counts what was offered and what it skipped
+        with self._cond:
+            self._offered += 1
+            if self._waiting is not None:
+                self._skipped += 1
+            self._waiting = fs
+            self._cond.notify()
         with self._stats_lock:
             self.stats.offered.add(time.monotonic())
 
     def close(self, timeout_s: float = 10.0) -> None:
-        self._newest.close()
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
         for t in self._threads:
             t.join(timeout_s)
+
+    def _take(self) -> tuple[Frame, FrameSet, _SetProgress] | None:
+        """The next frame to denoise: one of a started set first, else the first of the
+        newest waiting set; None once closed."""
+        with self._cond:
+            while not self._closed:
+                if self._frames:
+                    return self._frames.popleft()
+                fs, self._waiting = self._waiting, None
+                if fs is None:
+                    self._cond.wait()
+                elif not fs.frames:  # nothing to denoise: done as it starts
+                    self._set_done()
+                else:
+                    progress = _SetProgress(len(fs.frames))
+                    self._frames.extend((frame, fs, progress) for frame in fs.frames.values())
+                    if len(fs.frames) > 1:  # idle workers take the others
+                        self._cond.notify_all()
+            return None
+
+    def _set_done(self) -> None:
+        with self._stats_lock:
+            self.stats.sets_done += 1
+            self.stats.denoised.add(time.monotonic())
 
     def _run(self) -> None:
         # Capture comes first: the worker runs niced, so on a small host the readers and
         # publishers keep their rate and denoising takes what CPU is left.
         lower_this_thread(WORKER_NICE, "the denoise worker")
-        while (taken := self._newest.wait_take()) is not None:
-            _, fs = taken
-            for frame in fs.frames.values():
-                try:
-                    self._denoise_frame(frame, fs)
-                except Exception:  # one bad frame must not stop the stage
-                    with self._stats_lock:
-                        self.stats.errors += 1
-                    log.exception("%s: denoising frame %d failed", frame.camera, frame.frame_number)
+        while (taken := self._take()) is not None:
+            frame, fs, progress = taken
+            try:
+                self._denoise_frame(frame, fs)
+            except Exception:  # one bad frame must not stop the stage
+                with self._stats_lock:
+                    self.stats.errors += 1
+                log.exception("%s: denoising frame %d failed", frame.camera, frame.frame_number)
             with self._stats_lock:
-                self.stats.sets_done += 1
-                self.stats.denoised.add(time.monotonic())
+                progress.remaining -= 1
+                last = progress.remaining == 0
+            if last:
+                self._set_done()
 
     def _denoise_frame(self, frame: Frame, fs: FrameSet) -> None:
         t0 = time.perf_counter()
@@ -166,11 +225,12 @@ class DenoiseStage:
         self._publish(frame, denoised, fs.set_id, fs.t_sync_ns, t_ms)
         errors = None
         if frame.truth is not None:
-            valid = (frame.depth > 0) & (frame.truth > 0)
+            raw, truth = frame.depth[::ERROR_STRIDE, ::ERROR_STRIDE], frame.truth[::ERROR_STRIDE, ::ERROR_STRIDE]  # fmt: skip
+            valid = (raw > 0) & (truth > 0)
             mm = frame.depth_scale * 1000.0
             errors = (
-                ErrorStats.measure(frame.depth, frame.truth, valid, mm),
-                ErrorStats.measure(denoised, frame.truth, valid, mm),
+                ErrorStats.measure(raw, truth, valid, mm),
+                ErrorStats.measure(denoised[::ERROR_STRIDE, ::ERROR_STRIDE], truth, valid, mm),
             )
         with self._stats_lock:
             self.stats.frames_done += 1
@@ -184,8 +244,8 @@ class DenoiseStage:
         with self._stats_lock:
             st = self.stats
             counts = {
-                "sets_in": self._newest.offered, "sets_done": st.sets_done,
-                "frames_done": st.frames_done, "skipped": self._newest.skipped, "errors": st.errors,
+                "sets_in": self._offered, "sets_done": st.sets_done,
+                "frames_done": st.frames_done, "skipped": self._skipped, "errors": st.errors,
             }  # fmt: skip
             latency = list(st.latency_ms)
             now = time.monotonic()
