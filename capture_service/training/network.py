@@ -200,6 +200,20 @@ def _up(x: Tensor) -> Tensor:
     return F.interpolate(x, scale_factor=2.0, mode="nearest")
 
 
+# bilinear doubling as a transposed convolution: each output pixel 3/4 of its nearer and 1/4
+# of its farther input pixel in each direction
+_BILINEAR_TAPS = (0.25, 0.75, 0.75, 0.25)
+
+
+def _up_bilinear(x: Tensor) -> Tensor:
+    """`(N, 1, H, W)` -> `(N, 1, 2H, 2W)`: what `F.interpolate(..., mode="bilinear",
+    align_corners=False)` computes (the border pixels repeated outward), as a transposed
+    convolution, which OpenVINO runs in half the time of its resize."""
+    taps = torch.tensor(_BILINEAR_TAPS, dtype=x.dtype, device=x.device)
+    kernel = (taps[:, None] * taps[None, :]).reshape(1, 1, 4, 4)
+    return F.conv_transpose2d(F.pad(x, (1, 1, 1, 1), mode="replicate"), kernel, stride=2, padding=3)
+
+
 class PartialUNet(nn.Module):
     """The denoiser: `(x, mask)`, x `(N, c_in, H, W)` (depth in the paper), mask
     `(N, 1, H, W)` -> `(N, c_out, H, W)`, H and W multiples of 8. Width `ndf` (8 in the
@@ -492,6 +506,17 @@ def _block_median(values: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
     )
 
 
+def _softmax_mix(scores: Tensor, values: Tensor) -> Tensor:
+    """`(softmax(scores, dim=2) * values).sum(2)` for 4 candidates on dim 2, written out over
+    them: the engines fuse these element-wise operators into one pass, where a softmax and a
+    sum over a middle axis take three (and most of the upsampling's time)."""
+    s = [scores[:, :, k] for k in range(4)]
+    v = [values[:, :, k] for k in range(4)]
+    top = torch.maximum(torch.maximum(s[0], s[1]), torch.maximum(s[2], s[3]))
+    e = [torch.exp(sk - top) for sk in s]
+    return (e[0] * v[0] + e[1] * v[1] + e[2] * v[2] + e[3] * v[3]) / (e[0] + e[1] + e[2] + e[3])
+
+
 def _quarter_features(disp2: Tensor, base2: Tensor, mask2: Tensor, count: Tensor) -> Tensor:
     """The fast form's network input from half-resolution disparity `disp2`, its smoothed
     `base2`, validity `mask2` and valid pixels per block `count` (0-4), all `(N, 1, H, W)`:
@@ -604,7 +629,7 @@ class DenoiserNet(nn.Module):
         out = self.net(x)  # (N, FAST_OUTPUTS, H/4, W/4)
         with fp32:
             out = out.float()
-            residual = F.interpolate(out[:, :1], scale_factor=2.0, mode="bilinear", align_corners=False)  # fmt: skip
+            residual = _up_bilinear(out[:, :1])
             estimate = (base2 + residual) * mask2  # (N, 1, H/2, W/2) pixels
             # the logits, range and keep need no interpolation; split and mapped at a quarter
             # of the resolution, where that costs a quarter
@@ -613,16 +638,16 @@ class DenoiserNet(nn.Module):
             # give NaN where a pixel equals a candidate
             inv_range = _up(torch.exp(-out[:, 5:6].clamp(min=-8.0, max=8.0)) / CHAIN_SIGMA_PX)
             keep = _up(torch.sigmoid(out[:, 6:7] + FAST_KEEP_BIAS))
-            est_p, mask_p = F.pad(estimate, (1, 1, 1, 1)), F.pad(mask2, (1, 1, 1, 1))
+            est_p = F.pad(estimate, (1, 1, 1, 1))
             # (N, corner, candidate, H/2, W/2): all 16 at once, a few large operators
             values = torch.cat([_shifted(est_p, dy, dx) for dy, dx in _CANDIDATES], 1).unflatten(1, (4, 4))  # fmt: skip
-            valid = torch.cat([_shifted(mask_p, dy, dx) for dy, dx in _CANDIDATES], 1).unflatten(1, (4, 4))  # fmt: skip
             own = block_disp.unsqueeze(2)  # (N, 4, 1, H/2, W/2): each corner's measurement
             closeness = torch.square((own - values) * inv_range.unsqueeze(1))
-            # an invalid block never takes part: a fixed penalty would not do, as a far valid
+            # a block without a positive disparity (none of its pixels valid, or a correction
+            # that overshot) never takes part: a fixed penalty would not do, as a far valid
             # candidate's closeness can exceed it
-            scores = torch.where(valid > 0, logits.unsqueeze(1) - closeness, -1e9)
-            mixed = (torch.softmax(scores, dim=2) * values).sum(2)  # (N, 4, H/2, W/2)
+            scores = torch.where(values > 0, logits.unsqueeze(1) - closeness, -1e9)
+            mixed = _softmax_mix(scores, values)  # (N, 4, H/2, W/2)
             corners = mixed + keep * (block_disp - mixed)
             disp_out = F.pixel_shuffle(corners, 2)  # (N, 1, H, W)
             return fb / disp_out.clamp(min=1e-3) * mask
