@@ -10,7 +10,9 @@ Both are host wall-clock times of one machine.
 
 `--model` runs the network cases with another model (default `models/d415_filtered.onnx`,
 what the earlier results were measured with); `--cases` picks cases by name (repeatable); `--record`
-records every set too (and reports what the recorder wrote and dropped). CPU is split by the
+records every set too (and reports what the recorder wrote and dropped); `--repeat N` runs the
+cases in turns N times and reports each figure's median (each run beside it: on a shared VM
+one run can be a fifth off the next). CPU is split by the
 service's threads' priority: the denoise workers and their engine's threads run niced
 (`WORKER_NICE`), everything else (capture, sets, publishing, recording) does not.
 """
@@ -29,6 +31,7 @@ import threading
 import time
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -204,6 +207,20 @@ def run_case(denoiser: str, seconds: float, record: bool = False) -> dict[str, o
     }
 
 
+def median_figures(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Each numeric figure's median over `runs` (nested dicts alike); the rest of the first."""
+    out: dict[str, Any] = {}
+    for key, first in runs[0].items():
+        values = [r[key] for r in runs]
+        if isinstance(first, dict):
+            out[key] = median_figures(values)
+        elif isinstance(first, (int, float)) and not isinstance(first, bool) and None not in values:
+            out[key] = round(float(np.median(values)), 2)
+        else:
+            out[key] = first
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -213,15 +230,26 @@ def main() -> None:
     )
     ap.add_argument("--model", type=Path, default=MODEL, help="the network cases' model")
     ap.add_argument("--record", action="store_true", help="record every set as well")
+    ap.add_argument(
+        "--repeat", type=int, default=1,
+        help="run the cases in turns this many times and report each figure's median",
+    )  # fmt: skip
     args = ap.parse_args()
-    results = {}
     # the config is written to a temporary folder: a relative path would resolve there
-    for name, denoiser in cases(args.model.resolve()).items():
-        if args.cases and not any(text in name for text in args.cases):
-            continue
-        print(f"{name} ...", file=sys.stderr, flush=True)
-        results[name] = run_case(denoiser, args.seconds, args.record)
-        print(json.dumps(results[name]), file=sys.stderr, flush=True)
+    chosen = {
+        name: denoiser
+        for name, denoiser in cases(args.model.resolve()).items()
+        if not args.cases or any(text in name for text in args.cases)
+    }
+    runs: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for turn in range(args.repeat):
+        for name, denoiser in chosen.items():
+            print(f"{name} ({turn + 1}/{args.repeat}) ...", file=sys.stderr, flush=True)
+            runs[name].append(run_case(denoiser, args.seconds, args.record))
+            print(json.dumps(runs[name][-1]), file=sys.stderr, flush=True)
+    results = {
+        name: r[0] if len(r) == 1 else {**median_figures(r), "runs": r} for name, r in runs.items()
+    }
     report = {
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
         "date": time.strftime("%Y-%m-%d"),
