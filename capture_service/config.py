@@ -404,9 +404,9 @@ class DenoiserConfig(_Model):
         2,
         ge=1,
         le=16,
-        description="Parallel denoise workers, each on its own set (two by default: with the "
-        "fast model on 2 cores, 15.5-17.8 denoised fps per camera against 8-11 with one; they run "
-        "niced, so capture keeps its rate).",
+        description="Parallel denoise workers, sharing the frames of the set they denoise "
+        "(two by default: with the fast model on 2 cores, 28 denoised fps per camera of 4 at 30 "
+        "fps; one worker gives about half; they run niced, so capture keeps its rate).",
     )
     isolation: Literal["thread", "process"] = Field(
         "thread",

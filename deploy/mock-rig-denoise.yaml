@@ -12,4 +12,4 @@ denoiser:
   precision: fp32         # bf16: no faster for this model, and less accurate
   providers: [cpu]        # onnxruntime's: e.g. [tensorrt, cuda, cpu] on a GPU host
   threads: 1
-  workers: 2              # each on its own set; niced, so capture keeps its rate
+  workers: 2              # sharing each set's frames; niced, so capture keeps its rate
