@@ -506,3 +506,24 @@ def test_the_fast_form_is_a_twentieth_of_the_full_model_or_less():
     assert count_macs(fast, 360, 640) <= 0.5e9
     assert count_macs(full, 360, 640) == pytest.approx(10.18e9, rel=0.01)
     assert count_macs(fast, 360, 640) == pytest.approx(0.082e9, rel=0.02)
+
+
+def test_the_fast_forms_written_out_operators_compute_what_they_replace():
+    """The bilinear doubling as a transposed convolution and the softmax mix written out
+    over the 4 candidates equal torch's own operators, borders and excluded candidates
+    included."""
+    import torch.nn.functional as F
+
+    from capture_service.training.network import _softmax_mix, _up_bilinear
+
+    gen = torch.Generator().manual_seed(3)
+    for shape in ((1, 1, 1, 1), (2, 1, 5, 7), (1, 1, 23, 40)):
+        x = torch.randn(shape, generator=gen) * 10
+        expected = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+        assert torch.allclose(_up_bilinear(x), expected, atol=1e-5)
+    scores = torch.randn(2, 4, 4, 6, 8, generator=gen) * 20
+    scores[:, :, 1][scores[:, :, 1] > 0] = -1e9  # excluded candidates
+    scores[0, 0, :, 0, 0] = -1e9  # a pixel with none left: the plain mean, as softmax
+    values = torch.rand(2, 4, 4, 6, 8, generator=gen) * 50
+    expected = (torch.softmax(scores, dim=2) * values).sum(2)
+    assert torch.allclose(_softmax_mix(scores, values), expected, rtol=1e-5, atol=1e-4)
