@@ -74,6 +74,9 @@ def cases(model: Path = MODEL) -> dict[str, str]:
         "network (OpenVINO fp32), 2 workers": (
             f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, workers: 2}}"
         ),
+        "network (OpenVINO fp32), 3 workers": (
+            f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, workers: 3}}"
+        ),
         "network (OpenVINO fp32, 2 threads), 1 worker": (
             f"{{enabled: true, kind: onnx, model: '{model}', engine: openvino, threads: 2, workers: 1}}"
         ),
