@@ -281,7 +281,8 @@ class Denoiser:
         card's range and zero where invalid."""
         lo, hi = self.card.depth_clip_m
         mask = valid.astype(np.float32)
-        clipped = np.clip(batch, lo, hi) * mask
+        clipped = np.clip(batch, lo, hi)
+        clipped *= mask
         out = self._engine.run(clipped, mask)
         np.clip(out, lo, hi, out=out)
         out *= mask
