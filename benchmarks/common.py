@@ -1,11 +1,12 @@
 """What the benchmark scripts share: loopback ports, writing their JSON report, and the
-region tables of the validation benchmarks.
+options and region tables of the validation benchmarks.
 
 The scripts run as `python benchmarks/NAME.py`, which puts this folder on the import path.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import socket
 from pathlib import Path
@@ -39,6 +40,17 @@ def write_results(report: dict[str, Any], text: str, out: Path | None) -> None:
     if out:
         out.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
         out.with_suffix(".md").write_text(text)
+
+
+def add_view_arguments(p: argparse.ArgumentParser, worlds: int = 3) -> None:
+    """The validation views' options of the region benchmarks: how many worlds and cameras
+    per noise setting, which settings, and where to write the results."""
+    from capture_service.sources.mock.worlds import TRAIN_NOISE, VALIDATION_NOISE
+
+    p.add_argument("--worlds", type=int, default=worlds, help="per setting")
+    p.add_argument("--cameras", type=int, default=2)
+    p.add_argument("--noise", nargs="*", default=[*TRAIN_NOISE, *VALIDATION_NOISE])
+    p.add_argument("--out", type=Path, help="write OUT.json and OUT.md")
 
 
 def region_tables(results: dict[str, dict[str, Any]]) -> list[str]:

@@ -22,11 +22,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import region_tables, write_results
+from common import add_view_arguments, region_tables, write_results
 from validation_regions import score_setting
 
 from capture_service.denoise.heldout_eval import TUNING_SEED_BASE
-from capture_service.sources.mock.worlds import TRAIN_NOISE, VALIDATION_FAMILIES, VALIDATION_NOISE
+from capture_service.sources.mock.worlds import VALIDATION_FAMILIES
 from capture_service.training.export import load_checkpoint
 from capture_service.training.network import DenoiserNet
 
@@ -34,10 +34,7 @@ from capture_service.training.network import DenoiserNet
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("model", type=Path, help="an exported chain or guarded model (.onnx + card)")
-    p.add_argument("--worlds", type=int, default=5, help="per setting")
-    p.add_argument("--cameras", type=int, default=2)
-    p.add_argument("--noise", nargs="*", default=[*TRAIN_NOISE, *VALIDATION_NOISE])
-    p.add_argument("--out", type=Path, help="write OUT.json and OUT.md")
+    add_view_arguments(p, worlds=5)
     args = p.parse_args()
     torch.set_num_threads(2)
     trained, _ = load_checkpoint(args.model)

@@ -29,10 +29,10 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import region_tables, write_results
+from common import add_view_arguments, region_tables, write_results
 from validation_regions import score_setting
 
-from capture_service.sources.mock.worlds import TRAIN_NOISE, VALIDATION_FAMILIES, VALIDATION_NOISE
+from capture_service.sources.mock.worlds import VALIDATION_FAMILIES
 from capture_service.training.export import load_checkpoint
 from capture_service.training.network import masked_median3, window3
 
@@ -87,10 +87,7 @@ def median_ms(fn: Callable[[], Any], repeats: int = 15) -> float:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("model", type=Path, help="an exported model or a checkpoint")
-    p.add_argument("--worlds", type=int, default=3, help="per setting")
-    p.add_argument("--cameras", type=int, default=2)
-    p.add_argument("--noise", nargs="*", default=[*TRAIN_NOISE, *VALIDATION_NOISE])
-    p.add_argument("--out", type=Path, help="write OUT.json and OUT.md")
+    add_view_arguments(p)
     args = p.parse_args(argv)
     torch.set_num_threads(2)
     net = load_checkpoint(args.model)[0].eval()

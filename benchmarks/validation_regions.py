@@ -25,11 +25,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common import region_tables, write_results
+from common import add_view_arguments, region_tables, write_results
 
 from capture_service.denoise.heldout_eval import TUNING_SEED_BASE, views
 from capture_service.denoise.regions import RegionScores, region_masks
-from capture_service.sources.mock.worlds import TRAIN_NOISE, VALIDATION_FAMILIES, VALIDATION_NOISE
+from capture_service.sources.mock.worlds import VALIDATION_FAMILIES
 from capture_service.training.export import load_checkpoint
 from capture_service.training.network import classical_chain, masked_median3
 
@@ -37,10 +37,7 @@ from capture_service.training.network import classical_chain, masked_median3
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("models", type=Path, nargs="+", help="exported models or checkpoints")
-    p.add_argument("--worlds", type=int, default=3, help="per setting")
-    p.add_argument("--cameras", type=int, default=2)
-    p.add_argument("--noise", nargs="*", default=[*TRAIN_NOISE, *VALIDATION_NOISE])
-    p.add_argument("--out", type=Path, help="write OUT.json and OUT.md")
+    add_view_arguments(p)
     args = p.parse_args(argv)
     torch.set_num_threads(2)
     nets = {path.stem: load_checkpoint(path)[0].eval() for path in args.models}
