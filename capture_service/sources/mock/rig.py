@@ -201,6 +201,13 @@ class MockRig:
                     wait = 0.05 if due is None else (due - now - lookahead) / 1e9
                     self._render_cond.wait(wait)
                     continue
+                # every camera's buffer is filled up to the same trigger, fixed when the batch
+                # opens: a camera read while the batch runs does not get one frame more than
+                # the others, so a host that stops reading finds the same frames buffered in
+                # every camera and, after them, loses the same triggers
+                end = max(c.next_trigger() for c in todo) + RENDER_BATCH
+                for c in self.cameras:
+                    c.extend_batch(end)
             while not self._render_stop:
                 open_ = [c for c in cameras if c.batch_open()]
                 if not open_:
@@ -305,6 +312,7 @@ class MockCamera(CameraSource):
         self._interrupt = threading.Event()
         self._rendered: dict[int, MockFrame] = {}  # by trigger index, filled by the rig's renderer
         self._render_j = 0
+        self._batch_end = 0  # the running batch renders triggers before this one
         self._frame_ready = threading.Condition()
         self._acquired = False
         self._connected = False
@@ -422,13 +430,25 @@ class MockCamera(CameraSource):
             image = self._align.align(depth, DEPTH_SCALE, image)
         return MockColor(image, k, t_color)
 
+    def next_trigger(self) -> int:
+        """The trigger the host takes next."""
+        return self._next_j
+
     def wants_render(self) -> bool:
         """Whether the renderer should start a batch: at most one rendered frame is left."""
         return self._connected and self._render_j <= self._next_j + 1
 
     def batch_open(self) -> bool:
-        """Whether the running batch may render one more frame."""
-        return self._connected and self._render_j < self._next_j + RENDER_BATCH
+        """Whether the running batch may render one more frame: up to the trigger the batch
+        was opened for, and never more than `RENDER_BATCH` ahead of what the host took."""
+        return (
+            self._connected
+            and self._render_j < self._batch_end
+            and self._render_j < self._next_j + RENDER_BATCH
+        )
+
+    def extend_batch(self, end: int) -> None:
+        self._batch_end = max(self._batch_end, end)
 
     def next_render_time_ns(self) -> int:
         return self.trigger_time_ns(self._render_j)
