@@ -36,10 +36,10 @@ from capture_service.transport.publisher import RigPublisher
 from capture_service.transport.session import (
     build_config,
     check_listen_ports,
-    config_value,
     endpoints,
     exposure_warnings,
     open_session,
+    shm_pool_bytes,
 )
 from capture_service.transport.wire import (
     Rejections,
@@ -165,7 +165,7 @@ class CaptureService:
                 status_provider=lambda: self.status().to_wire(),
                 config_provider=lambda: dump_config(self.config),
                 record_control=(self.recording.remote_start, self.recording.remote_stop),
-                shm_pool_bytes=self._shm_pool_bytes(),
+                shm_pool_bytes=shm_pool_bytes(self._zenoh_conf, self.config.zenoh),
             )
             undo.callback(self._close_part, "publisher")
             if self.config.ros2.enabled:
@@ -320,12 +320,6 @@ class CaptureService:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    def _shm_pool_bytes(self) -> int | None:
-        """The publishers' shared-memory pool: none when the effective Zenoh config turns
-        shared memory off (a config file may)."""
-        enabled = config_value(self._zenoh_conf, "transport/shared_memory/enabled")
-        return self.config.zenoh.shm_pool_mb << 20 if enabled else None
 
     def _denoiser_status(self) -> dict[str, Any]:
         if self.denoise is not None:

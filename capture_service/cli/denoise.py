@@ -69,7 +69,7 @@ def cmd_denoise(args: argparse.Namespace) -> int:
         open_when_reachable,
         stop_with_parent,
     )
-    from capture_service.transport.session import build_config, client_settings, config_value
+    from capture_service.transport.session import build_config, client_settings, shm_pool_bytes
 
     wait_s = CONNECT_WAIT_S if args.wait is None else args.wait
     if not wait_s >= 0:
@@ -97,8 +97,7 @@ def cmd_denoise(args: argparse.Namespace) -> int:
     session = open_when_reachable(conf, stopped, deadline, give_up_after_s=give_up)
     if session is None:
         return 0
-    # no pool where the effective config turns shared memory off (a config file may)
-    pool = settings.shm_pool_mb << 20 if config_value(conf, "transport/shared_memory/enabled") else None  # fmt: skip
+    pool = shm_pool_bytes(conf, settings)  # the service's size, for the rig's denoised stream
     worker = DenoiseWorker(session, denoiser, prefix=args.prefix, rig=args.rig, shm_pool_bytes=pool)
     log.info("denoising %s/%s/*/depth/raw with %s", args.prefix, args.rig, denoiser.model_id)
     try:

@@ -21,7 +21,6 @@ from typing import Any
 
 import zenoh
 
-from capture_service.config import ZenohConfig
 from capture_service.denoise.runtime import Denoiser
 from capture_service.errors import ConfigError
 from capture_service.queues import NewestWins
@@ -52,10 +51,6 @@ CONNECT_WAIT_S = 30.0
 # Zenoh logs each refused handshake as an error, every retry again; the worker says it once
 # in its own words (RUST_LOG=warn shows Zenoh's lines)
 _RETRY_LOG_FILTER = "error,zenoh_transport::unicast::establishment::open=off"
-# the worker's output pool is the service's (`zenoh.shm_pool_mb`): at 4 x 30 fps a smaller
-# one is taken by a reader that queues frames for a fraction of a second, and from then on
-# every frame goes as a copy
-DEFAULT_SHM_POOL_BYTES = int(ZenohConfig.model_fields["shm_pool_mb"].default) << 20
 
 
 def stop_with_parent(pid: int, stopped: threading.Event) -> None:
@@ -105,10 +100,11 @@ def open_when_reachable(
 
 
 class DenoiseWorker:
-    def __init__(self, session: zenoh.Session, denoiser: Denoiser, prefix: str = "capture", rig: str = "*", shm_pool_bytes: int | None = DEFAULT_SHM_POOL_BYTES) -> None:  # fmt: skip
-        """`shm_pool_bytes`: the shared-memory pool for its output, the service's own default
-        size: a reader holding frames for a second takes that much of the rig's denoised
-        stream; None, no shared memory."""
+    def __init__(self, session: zenoh.Session, denoiser: Denoiser, prefix: str = "capture", rig: str = "*", *, shm_pool_bytes: int | None) -> None:  # fmt: skip
+        """`shm_pool_bytes`: the shared-memory pool for its output, None for none. The
+        service's size (`transport.session.shm_pool_bytes`): at 4 x 30 fps a smaller one is
+        taken by a reader that queues frames for a fraction of a second, and from then on
+        every frame goes as a copy."""
         self.session = session
         self.shm = ShmPayloads(shm_pool_bytes)
         self.denoiser = denoiser

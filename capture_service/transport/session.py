@@ -30,6 +30,7 @@ __all__ = [
     "init_zenoh_logging",
     "open_session",
     "port_listened_on",
+    "shm_pool_bytes",
 ]
 
 log = logging.getLogger(__name__)
@@ -87,6 +88,14 @@ def build_config(
 
 
 _LOOPBACK_HOSTS = ("127.", "[::1]", "localhost")
+
+
+def shm_pool_bytes(conf: zenoh.Config, settings: ZenohConfig) -> int | None:
+    """The shared-memory pool a session's publishers allocate their frames in
+    (`zenoh.shm_pool_mb`): none when the effective config `conf` turns shared memory off (a
+    Zenoh config file may)."""
+    enabled = config_value(conf, "transport/shared_memory/enabled")
+    return settings.shm_pool_mb << 20 if enabled else None
 
 
 def config_value(conf: zenoh.Config, key: str) -> Any:
