@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -34,7 +33,7 @@ from validation_regions import score_setting
 
 from capture_service.sources.mock.worlds import VALIDATION_FAMILIES
 from capture_service.training.export import load_checkpoint
-from capture_service.training.network import masked_median3, window3
+from capture_service.training.network import masked_median3, window, window3
 
 Net = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 # (radius, share, min_neighbours): the rules compared
@@ -45,16 +44,11 @@ def unsupported(depth: torch.Tensor, mask: torch.Tensor, radius: int, share: flo
     """Valid pixels with no valid neighbour within `radius` (a square window) whose disparity
     is within `share` of their own."""
     disp = mask / depth.clamp(min=0.05)
-    r = radius
-    pd, pm = F.pad(disp, (r, r, r, r)), F.pad(mask, (r, r, r, r))
-    h, w = disp.shape[-2:]
+    near, valid = window(disp, radius), window(mask, radius)
+    del near[len(near) // 2], valid[len(valid) // 2]  # not the pixel itself
     gap = torch.full_like(disp, 1e3)
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            if dy or dx:
-                n = pd[..., r + dy : r + dy + h, r + dx : r + dx + w]
-                m = pm[..., r + dy : r + dy + h, r + dx : r + dx + w]
-                gap = torch.minimum(gap, torch.where(m > 0, (n - disp).abs(), 1e3))
+    for n, m in zip(near, valid, strict=True):
+        gap = torch.minimum(gap, torch.where(m > 0, (n - disp).abs(), 1e3))
     return (gap > share * disp) & (mask > 0)
 
 

@@ -91,6 +91,7 @@ __all__ = [
     "neighbours",
     "partial_conv2d",
     "smooth_disparity",
+    "window",
     "window3",
 ]
 
@@ -325,14 +326,22 @@ def window3(x: Tensor) -> list[Tensor]:
     zero beyond the border, row-major (the centre is item 4): `neighbours(x, 1)` as slices
     of one padded copy, which the engines run several times faster than the one-hot
     convolution and a sort over its channels."""
-    padded = F.pad(x, (1, 1, 1, 1))
-    return [_shifted(padded, dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+    return window(x, 1)
 
 
-def _shifted(padded: Tensor, dy: int, dx: int) -> Tensor:
-    """From a copy padded by one pixel on every side, each pixel's neighbour at (dy, dx)."""
-    h, w = padded.shape[-2] - 2, padded.shape[-1] - 2
-    return padded[..., 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+def window(x: Tensor, radius: int) -> list[Tensor]:
+    """`window3` for a (2r+1)^2 window: its values as (2r+1)^2 tensors of `x`'s shape, zero
+    beyond the border, row-major (the centre is item (2r+1)^2 // 2)."""
+    r = radius
+    padded = F.pad(x, (r, r, r, r))
+    steps = range(-r, r + 1)
+    return [_shifted(padded, dy, dx, r) for dy in steps for dx in steps]
+
+
+def _shifted(padded: Tensor, dy: int, dx: int, pad: int = 1) -> Tensor:
+    """From a copy padded by `pad` pixels on every side, each pixel's neighbour at (dy, dx)."""
+    h, w = padded.shape[-2] - 2 * pad, padded.shape[-1] - 2 * pad
+    return padded[..., pad + dy : pad + dy + h, pad + dx : pad + dx + w]
 
 
 def _sorting_network(n: int) -> list[tuple[int, int]]:
